@@ -1,0 +1,842 @@
+"""data.py -- the block world of O2P2 (Janner et al., ICLR 2019), Section 4.1, plus shared helpers.
+
+    python data.py --tiny                          # 256 pairs into data/tiny, a few seconds
+    python data.py --n 60000 --out data/train      # the paper's training set
+    python data.py --compare-goals ../shared/goals # is our world the authors' world?
+
+The paper: "we simulated dropping a block on top of a platform containing up to four other blocks
+... 60,000 training images using the MuJoCo simulator ... ground truth segmentations corresponding
+to visible portions of objects". Each training pair is (I0, I1): I0 shows one block held mid-air
+above 1-4 settled blocks, I1 shows the scene after the held block was released and everything
+came to rest. The facts below come from the authors' generator (../shared/SPEC.md).
+
+Scene (world frame: x right, y away from the camera is negative, z up)
+- physics: timestep 0.002 s, MuJoCo's default contacts; gravity -9.81 z.
+- camera at (0, 5, 1), euler (-1.57, 0, 0), fovy 45: it looks along -y. Its up vector is world -z,
+  so every rendered image is flipped vertically (``render``).
+- lights: diffuse 1.5, direction (0, -1, 0), at (0, 4, 4) and (0, 4, 1); MuJoCo's default headlight.
+- floor: plane at z = -0.5, 10 x 10 (its far edge shows at y = -5), rgba 0.9, material emission 0.25.  Invisible walls (they collide, they
+  are never drawn): y = -4 behind the blocks, x = -3 and x = +3 at the sides.
+- materials: the sampled rgb, specular 0, shininess 0, emission 0.25.
+- shapes (meshes, body frame at the bounding-box centre):
+  cube 0.8 x 0.8 x 0.8;  horizontal_rectangle 1.6 x 0.8 x 0.8 (long axis x);
+  tetrahedron -- the paper's "triangle", a square pyramid with a 0.8 x 0.8 base and height 0.8.
+- images: rendered at 128 x 128 and downsampled (antialiased bilinear, kernel [1 3 3 1]/8) to 64.
+  A block's visible mask is its id in MuJoCo's segmentation render at 128, downsampled the same
+  way, then > 0 (this reproduces the original's one-pixel dilation).
+
+Sampling one pair (``sample_pair``)
+- 1-4 resting blocks, shapes uniform; x ~ U[-0.5, 0.5], y ~ U[-0.5, 0], started as a column at
+  z = 0, 1, 2, ...; yaw ~ U[0, pi] for cubes and pyramids, 0 for the rectangle;
+  colour HSV with H ~ U[0, 1], S ~ U[0.5, 1], V ~ U[0.5, 1].
+- the resting blocks settle (cap 2000 steps) while the held block is kept out of the way.
+- the held block: half the time above a random resting block, otherwise x ~ U[-1.75, 1.75],
+  y ~ U[-0.5, 0], z ~ U[0, 3]; resampled until it overlaps nothing.  I0 is rendered now.
+- release and settle (cap 1000 steps = 2 s, the original's fixed horizon); I1 is rendered.
+
+Steady state (``World.settle``): every active block's linear and angular speed (|qvel| of its free
+joint, m/s and rad/s) stays below ``STEADY_TOL`` = 0.005 for ``STEADY_PATIENCE`` = 50 consecutive
+steps (0.1 s; checked every 10 steps), or the step cap is reached.  The original simply ran a fixed number of steps; the
+early stop gives the same resting state (the speeds are ~0) at a third of the cost.
+
+Stored per pair, padded to K = 5 objects with ``valid``: I0, I1 (uint8 64x64x3); M0, M1 visible
+masks (K, 64, 64); shape id, pos, quat (w, x, y, z) in both; rgb.  The held block is object 0.
+
+This file also holds the helpers every other script shares: the dataclass -> argparse ``cli``,
+``seed_everything``, ``Progress``, atomic writes, a tiny PNG codec and ``UserError``.
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import colorsys
+import dataclasses
+import inspect
+import json
+import os
+import random
+import struct
+import sys
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+if not os.environ.get("MUJOCO_GL"):  # must happen before `import mujoco`
+    os.environ["MUJOCO_GL"] = "egl"  # headless GPU-less GL; "osmesa" is the fallback
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+SHAPES = ("cube", "horizontal_rectangle", "tetrahedron")  # shape id = index here
+SHAPE_ALIASES = {"triangle": "tetrahedron", "rectangle": "horizontal_rectangle"}
+HALF = {"cube": (0.4, 0.4, 0.4), "horizontal_rectangle": (0.8, 0.4, 0.4), "tetrahedron": (0.4, 0.4, 0.4)}
+K = 5                 # objects per training pair (1-4 resting + 1 held), padded
+IMG = 64              # image side the model sees
+RENDER = 128          # image side MuJoCo renders at, downsampled 2x
+FLOOR_Z = -0.5
+STEADY_TOL = 0.005    # m/s and rad/s
+STEADY_PATIENCE = 50  # steps (0.1 s) every speed must stay under STEADY_TOL
+PARK_Y = 60.0         # unused blocks float (gravity compensated) behind the camera
+
+
+# ----------------------------------------------------------------------------------------------
+# Shared helpers: errors, configuration, seeding, progress, atomic files, PNG
+# ----------------------------------------------------------------------------------------------
+class UserError(Exception):
+    """Bad input from the user: printed as one line, no traceback (see ``main_guard``)."""
+
+
+def main_guard(main):
+    """Run ``main()``; a ``UserError`` becomes ``error: ...`` on stderr and exit status 2."""
+    try:
+        main()
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("interrupted: finished files are kept; run the same command again to resume", file=sys.stderr)
+        sys.exit(130)
+
+
+def field_docs(cls) -> dict[str, str]:
+    """The one-line docstring under each dataclass field, read from the source.
+
+    >>> @dataclass
+    ... class A:
+    ...     x: int = 1
+    ...     "the x"
+    >>> field_docs(A)  # doctest: +SKIP
+    {'x': 'the x'}
+    """
+    try:
+        body = ast.parse(inspect.getsource(cls)).body[0].body
+    except (OSError, TypeError):
+        return {}
+    docs = {}
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+            docs[a.target.id] = str(b.value.value)
+    return docs
+
+
+def cli(cls, presets: dict[str, dict], argv=None, description: str = ""):
+    """Turn a config dataclass into argparse.  ``--NAME`` for each preset sets its values;
+    explicit flags win over presets, presets over the dataclass defaults.
+
+    >>> @dataclass
+    ... class C:
+    ...     n: int = 10
+    ...     "how many"
+    ...     fast: bool = False
+    ...     "go fast"
+    >>> cli(C, {"tiny": {"n": 2}}, ["--tiny"])
+    C(n=2, fast=False)
+    >>> cli(C, {"tiny": {"n": 2}}, ["--tiny", "--n", "3", "--fast"])
+    C(n=3, fast=True)
+    """
+    docs = field_docs(cls)
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for name, values in presets.items():
+        p.add_argument(f"--{name}", action="store_true", help=f"preset: {values}")
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if f.type in (bool, "bool"):
+            p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=docs.get(f.name))
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(str(f.type).replace("<class '", "").rstrip("'>"), str)
+            p.add_argument(flag, dest=f.name, type=kind, default=default, help=docs.get(f.name))
+    args = p.parse_args(argv)
+    chosen = [n for n in presets if getattr(args, n)]
+    if len(chosen) > 1:
+        raise UserError(f"choose one preset, not {' and '.join('--' + c for c in chosen)}")
+    if chosen:  # re-parse with the preset as defaults, so explicit flags still win
+        p.set_defaults(**presets[chosen[0]])
+        args = p.parse_args(argv)
+    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+
+
+def seed_everything(seed: int) -> np.random.Generator:
+    """One seed for python, numpy and torch; returns the numpy Generator to pass around."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    try:
+        import torch
+        torch.manual_seed(seed)
+    except ImportError:
+        pass
+    return np.random.default_rng(seed)
+
+
+def fmt_time(s: float) -> str:
+    """
+    >>> fmt_time(75), fmt_time(3725)
+    ('1m15s', '1h02m')
+    """
+    s = int(s)
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+class Progress:
+    """Prints one fixed-format line at most every ``every`` seconds: step, metrics, rate, ETA."""
+
+    def __init__(self, total: int, start: int = 0, unit: str = "it", every: float = 5.0, name: str = "step"):
+        self.total, self.start, self.unit, self.every, self.name = total, start, unit, every, name
+        self.t0 = self.last = time.time()
+
+    def rate(self, done: int) -> float:
+        return (done - self.start) / max(time.time() - self.t0, 1e-9)
+
+    def update(self, done: int, force: bool = False, **metrics) -> bool:
+        now = time.time()
+        if not force and now - self.last < self.every:
+            return False
+        self.last = now
+        r = self.rate(done)
+        eta = (self.total - done) / r if r > 0 else float("inf")
+        ms = "  ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
+        eta_s = fmt_time(eta) if eta != float("inf") else "?"
+        print(f"{self.name} {done:>7d}/{self.total}  {ms}  {r:7.1f} {self.unit}/s  eta {eta_s}", flush=True)
+        return True
+
+
+def atomic_write(path, write_fn, suffix: str = "") -> None:
+    """Call ``write_fn(tmp_path)`` then rename onto ``path``: readers never see half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{suffix}")
+    try:
+        write_fn(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_json(path, obj) -> None:
+    atomic_write(path, lambda p: Path(p).write_text(json.dumps(obj, indent=1, default=_json_default) + "\n"))
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def png_bytes(img: np.ndarray) -> bytes:
+    """Encode uint8 (H, W) or (H, W, 3|4) as PNG (zlib only, no extra packages)."""
+    img = np.ascontiguousarray(img, dtype=np.uint8)
+    if img.ndim == 2:
+        img = img[..., None]
+    h, w, c = img.shape
+    ctype = {1: 0, 3: 2, 4: 6}[c]
+    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
+    chunk = lambda tag, data: struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, ctype, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+def write_png(path, img: np.ndarray) -> None:
+    atomic_write(path, lambda p: Path(p).write_bytes(png_bytes(img)))
+
+
+def read_png(path) -> np.ndarray:
+    """Decode an 8-bit, non-interlaced PNG to uint8 (H, W, C).
+
+    >>> img = (np.arange(48).reshape(4, 4, 3) * 5).astype(np.uint8)
+    >>> import tempfile; p = Path(tempfile.mkdtemp()) / "a.png"; write_png(p, img)
+    >>> bool((read_png(p) == img).all())
+    True
+    """
+    data = Path(path).read_bytes()
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise UserError(f"{path} is not a PNG file")
+    pos, idat = 8, b""
+    while pos < len(data):
+        n, tag = struct.unpack(">I4s", data[pos:pos + 8])
+        body = data[pos + 8:pos + 8 + n]
+        if tag == b"IHDR":
+            w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", body)
+        elif tag == b"IDAT":
+            idat += body
+        pos += 12 + n
+    if depth != 8 or interlace or ctype not in (0, 2, 4, 6):
+        raise UserError(f"{path}: only 8-bit non-interlaced grey/RGB/RGBA PNGs are supported")
+    c = {0: 1, 2: 3, 4: 2, 6: 4}[ctype]
+    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 1 + w * c)
+    out = np.zeros((h, w * c), np.int32)
+    for y in range(h):  # undo the per-row filters of the PNG standard
+        f, line = raw[y, 0], raw[y, 1:].astype(np.int32)
+        up = out[y - 1] if y else np.zeros(w * c, np.int32)
+        if f == 0:
+            out[y] = line
+        elif f == 2:
+            out[y] = (line + up) & 255
+        else:
+            row = np.zeros(w * c, np.int32)
+            for x in range(w * c):
+                left = row[x - c] if x >= c else 0
+                ul = up[x - c] if x >= c else 0
+                if f == 1:
+                    pred = left
+                elif f == 3:
+                    pred = (left + up[x]) >> 1
+                else:  # Paeth
+                    p0 = left + up[x] - ul
+                    pa, pb, pc = abs(p0 - left), abs(p0 - up[x]), abs(p0 - ul)
+                    pred = left if pa <= pb and pa <= pc else (up[x] if pb <= pc else ul)
+                row[x] = (line[x] + pred) & 255
+            out[y] = row
+    return out.astype(np.uint8).reshape(h, w, c)
+
+
+def image_grid(rows: list[list[np.ndarray]], pad: int = 2) -> np.ndarray:
+    """Tile equal-sized uint8 (H, W, 3) images into one picture with white gutters."""
+    h, w = rows[0][0].shape[:2]
+    ncol = max(len(r) for r in rows)
+    out = np.full((len(rows) * (h + pad) + pad, ncol * (w + pad) + pad, 3), 255, np.uint8)
+    for i, r in enumerate(rows):
+        for j, im in enumerate(r):
+            im = im if im.ndim == 3 else np.repeat(im[..., None], 3, -1)
+            out[pad + i * (h + pad):pad + i * (h + pad) + h, pad + j * (w + pad):pad + j * (w + pad) + w] = im
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Blocks and the MuJoCo scene
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class Block:
+    """One block: ``shape`` in SHAPES, ``pos`` (3,), ``quat`` (w, x, y, z), ``rgb`` in [0, 1]."""
+    shape: str
+    pos: np.ndarray
+    quat: np.ndarray = field(default_factory=lambda: np.array([1.0, 0, 0, 0]))
+    rgb: np.ndarray = field(default_factory=lambda: np.array([0.8, 0.2, 0.2]))
+
+    def __post_init__(self):
+        self.shape = SHAPE_ALIASES.get(self.shape, self.shape)
+        if self.shape not in SHAPES:
+            raise UserError(f"unknown shape {self.shape!r}: use one of {', '.join(SHAPES)} (or 'triangle')")
+        self.pos = np.asarray(self.pos, float).reshape(3)
+        self.quat = np.asarray(self.quat, float).reshape(4)
+        self.rgb = np.asarray(self.rgb, float).reshape(3)
+
+    def to_json(self) -> dict:
+        return {"shape": self.shape, "pos": self.pos.round(6).tolist(), "quat": self.quat.round(6).tolist(),
+                "rgb": self.rgb.round(6).tolist()}
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """Rotation about z as (w, x, y, z).
+
+    >>> yaw_quat(0.0).tolist()
+    [1.0, 0.0, 0.0, 0.0]
+    """
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def _vertices(shape: str) -> str:
+    hx, hy, hz = HALF[shape]
+    if shape == "tetrahedron":  # square pyramid, frame at the bounding-box centre
+        v = [(sx * hx, sy * hy, -hz) for sx in (-1, 1) for sy in (-1, 1)] + [(0, 0, hz)]
+    else:
+        v = [(sx * hx, sy * hy, sz * hz) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+    return " ".join(f"{c:g}" for p in v for c in p)
+
+
+def scene_xml(capacity: dict[str, int]) -> str:
+    """MJCF of the scene with ``capacity[shape]`` blocks of each shape (unused ones are parked)."""
+    bodies, mats = [], []
+    for s in SHAPES:
+        for i in range(capacity.get(s, 0)):
+            n = f"{s}_{i}"
+            mats.append(f'<material name="m_{n}" rgba="0.5 0.5 0.5 1" specular="0" shininess="0" emission="0.25"/>')
+            bodies.append(f'<body name="{n}" pos="{len(bodies) * 3} {PARK_Y} 0" gravcomp="1"><freejoint/>'
+                          f'<geom name="{n}" type="mesh" mesh="{s}" material="m_{n}"/></body>')
+    meshes = "".join(f'<mesh name="{s}" vertex="{_vertices(s)}"/>' for s in SHAPES)
+    wall = 'rgba="0 0 0 0" group="3"'  # invisible (group 3 is never drawn) but collides
+    return f"""<mujoco model="o2p2 block world">
+  <compiler angle="radian"/>
+  <option timestep="0.002"/>
+  <visual><global offwidth="{RENDER}" offheight="{RENDER}"/><quality offsamples="0" shadowsize="2048"/></visual>
+  <asset>{meshes}
+    <material name="floor" rgba="0.9 0.9 0.9 1" emission="0.25"/>
+    {''.join(mats)}
+  </asset>
+  <worldbody>
+    <camera name="cam" pos="0 5 1" euler="-1.57 0 0" fovy="45"/>
+    <light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 4"/>
+    <light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 1"/>
+    <geom name="floor" type="plane" pos="0 0 {FLOOR_Z}" size="5 5 0.1" material="floor"/>
+    <geom name="wall_back" type="box" pos="0 -4.1 0" size="20 0.1 20" {wall}/>
+    <geom name="wall_left" type="box" pos="-3.1 0 0" size="0.1 20 20" {wall}/>
+    <geom name="wall_right" type="box" pos="3.1 0 0" size="0.1 20 20" {wall}/>
+    {''.join(bodies)}
+  </worldbody>
+</mujoco>"""
+
+
+def downsample2(x: np.ndarray) -> np.ndarray:
+    """Antialiased bilinear 2x downsample (PIL / torch ``antialias=True``): separable kernel
+    [1, 3, 3, 1] / 8 at stride 2, renormalised at the borders.  (H, W, ...) -> (H/2, W/2, ...).
+
+    >>> downsample2(np.ones((4, 4))).tolist()
+    [[1.0, 1.0], [1.0, 1.0]]
+    """
+    x = np.asarray(x, np.float32)
+
+    def along(a, axis):
+        a = np.moveaxis(a, axis, 0)
+        p = np.concatenate([a[:1] * 0, a, a[:1] * 0], 0)  # zero pad, renormalise below
+        out = p[0:-2:2] * 1 + p[1:-1:2] * 3 + p[2::2] * 3 + p[3::2] * 1
+        wsum = np.full(out.shape[0], 8.0, np.float32)
+        wsum[0] = wsum[-1] = 7.0
+        out = out / wsum.reshape((-1,) + (1,) * (out.ndim - 1))
+        return np.moveaxis(out, 0, axis)
+
+    return along(along(x, 0), 1)
+
+
+class World:
+    """A MuJoCo block world holding up to ``capacity[shape]`` blocks of each shape.
+
+    The model is compiled once; ``reset(blocks)`` moves the needed bodies into the scene and
+    parks the rest behind the camera with gravity compensation, so resetting costs microseconds
+    (compiling the XML and making a GL context cost milliseconds).
+
+    >>> w = World.from_blocks([Block("cube", [0, 0, 1.0])])
+    >>> steps = w.settle()
+    >>> round(float(w.blocks()[0].pos[2]), 2)   # resting on the floor: -0.5 + 0.4
+    -0.1
+    >>> w.masks().shape, w.render().shape, w.render().dtype
+    ((1, 64, 64), (64, 64, 3), dtype('uint8'))
+    """
+
+    def __init__(self, capacity: dict[str, int] | int = 5, shadows: bool = False):
+        self.capacity = {s: capacity for s in SHAPES} if isinstance(capacity, int) else dict(capacity)
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.capacity))
+        self.data = mujoco.MjData(self.model)
+        self.slots = {s: [self.model.body(f"{s}_{i}").id for i in range(self.capacity.get(s, 0))] for s in SHAPES}
+        self.renderer = None
+        self.shadows = shadows
+        self.active: list[int] = []  # body ids of the blocks in the scene, in the order given
+        self.shape_of: list[str] = []
+        self.opt = mujoco.MjvOption()
+        self.opt.geomgroup[3] = 0  # the invisible walls
+
+    @classmethod
+    def from_blocks(cls, blocks: list[Block], shadows: bool = False) -> "World":
+        """Build a model that fits exactly these blocks and put them in it."""
+        cap = {s: sum(b.shape == s for b in blocks) for s in SHAPES}
+        w = cls(cap, shadows=shadows)
+        w.reset(blocks)
+        return w
+
+    # -- state ------------------------------------------------------------------------------
+    def _qadr(self, body: int) -> tuple[int, int]:
+        j = self.model.body_jntadr[body]
+        return self.model.jnt_qposadr[j], self.model.jnt_dofadr[j]
+
+    def reset(self, blocks: list[Block]) -> None:
+        """Put ``blocks`` in the scene (at rest), park every other body."""
+        m, d = self.model, self.data
+        need = {s: sum(b.shape == s for b in blocks) for s in SHAPES}
+        for s in SHAPES:
+            if need[s] > len(self.slots[s]):
+                raise UserError(f"{need[s]} blocks of shape {s} but this World holds {len(self.slots[s])}: "
+                                f"make it with World(capacity=...) or World.from_blocks")
+        mujoco.mj_resetData(m, d)
+        self.active, self.shape_of = [], []
+        used = {s: 0 for s in SHAPES}
+        for b in blocks:
+            body = self.slots[b.shape][used[b.shape]]
+            used[b.shape] += 1
+            self.active.append(body)
+            self.shape_of.append(b.shape)
+        for s in SHAPES:
+            for body in self.slots[s][used[s]:]:
+                self._park(body)
+        for i, b in enumerate(blocks):
+            self.set_block(i, b)
+        mujoco.mj_forward(m, d)
+
+    def _park(self, body: int) -> None:
+        qa, va = self._qadr(body)
+        self.data.qpos[qa:qa + 7] = [3.0 * body, PARK_Y, 0, 1, 0, 0, 0]
+        self.data.qvel[va:va + 6] = 0
+        self.model.body_gravcomp[body] = 1.0
+
+    def set_block(self, i: int, b: Block) -> None:
+        """Move active block ``i`` to ``b``'s pose and colour, at rest."""
+        body = self.active[i]
+        qa, va = self._qadr(body)
+        self.data.qpos[qa:qa + 3] = b.pos
+        self.data.qpos[qa + 3:qa + 7] = b.quat / np.linalg.norm(b.quat)
+        self.data.qvel[va:va + 6] = 0
+        self.model.body_gravcomp[body] = 0.0
+        self.model.mat_rgba[self.model.geom_matid[self.model.body_geomadr[body]]] = [*b.rgb, 1.0]
+
+    def blocks(self) -> list[Block]:
+        """The ground-truth state of every active block, in the order given to ``reset``."""
+        out = []
+        for body, s in zip(self.active, self.shape_of):
+            qa, _ = self._qadr(body)
+            rgb = self.model.mat_rgba[self.model.geom_matid[self.model.body_geomadr[body]]][:3]
+            out.append(Block(s, self.data.qpos[qa:qa + 3].copy(), self.data.qpos[qa + 3:qa + 7].copy(), rgb.copy()))
+        return out
+
+    def speeds(self) -> np.ndarray:
+        """Largest |qvel| component of each active block."""
+        return np.array([np.abs(self.data.qvel[self._qadr(b)[1]:self._qadr(b)[1] + 6]).max() for b in self.active])
+
+    # -- physics ----------------------------------------------------------------------------
+    def hold(self, i: int) -> None:
+        """Hold active block ``i`` in mid-air: zero velocity and gravity compensated, so it stays
+        exactly where it is (the scene is built so that nothing touches it)."""
+        body = self.active[i]
+        self.data.qvel[self._qadr(body)[1]:][:6] = 0
+        self.model.body_gravcomp[body] = 1.0
+
+    def release(self, i: int) -> None:
+        """Let go of active block ``i``: gravity acts on it again."""
+        self.model.body_gravcomp[self.active[i]] = 0.0
+
+    def step(self, n: int = 1) -> None:
+        """Simulate ``n`` physics steps of 0.002 s."""
+        mujoco.mj_step(self.model, self.data, nstep=n)
+
+    def settle(self, max_steps: int = 1000, tol: float = STEADY_TOL, patience: int = STEADY_PATIENCE,
+               every: int = 10) -> int:
+        """Step until every block's speed stays below ``tol`` for ``patience`` steps (checked every
+        ``every`` steps), or ``max_steps``.  Returns the number of steps taken."""
+        dofs = np.concatenate([np.arange(6) + self._qadr(b)[1] for b in self.active])
+        calm, t = 0, 0
+        while t < max_steps:
+            n = min(every, max_steps - t)
+            self.step(n)
+            t += n
+            calm = calm + n if np.abs(self.data.qvel[dofs]).max() < tol else 0
+            if calm >= patience:
+                break
+        return t
+
+    def overlaps(self, i: int, margin: float = 0.0) -> bool:
+        """Does active block ``i`` penetrate anything (floor, walls, another block)?"""
+        mujoco.mj_forward(self.model, self.data)
+        geom = self.model.body_geomadr[self.active[i]]
+        for c in self.data.contact[:self.data.ncon]:
+            if geom in (c.geom1, c.geom2) and c.dist < -margin:
+                return True
+        return False
+
+    # -- rendering --------------------------------------------------------------------------
+    def _render128(self, segmentation: bool) -> np.ndarray:
+        if self.renderer is None:
+            self.renderer = mujoco.Renderer(self.model, RENDER, RENDER)
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
+        r = self.renderer
+        if segmentation:
+            r.enable_segmentation_rendering()
+        else:
+            r.disable_segmentation_rendering()
+        r.update_scene(self.data, camera="cam", scene_option=self.opt)
+        return r.render()[::-1]  # the camera's up is world -z: flip so +z is up in the image
+
+    def render(self) -> np.ndarray:
+        """RGB, uint8 (64, 64, 3): rendered at 128 and downsampled."""
+        return np.clip(np.round(downsample2(self._render128(False))), 0, 255).astype(np.uint8)
+
+    def masks(self) -> np.ndarray:
+        """Visible (occlusion-aware) mask of each active block, bool (N, 64, 64)."""
+        seg = self._render128(True)[..., 0]  # geom id per pixel, -1 for background
+        geoms = self.model.body_geomadr[self.active]
+        full = (seg[None] == geoms[:, None, None]).astype(np.float32)  # (N, 128, 128)
+        return downsample2(full.transpose(1, 2, 0)).transpose(2, 0, 1) > 0
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+
+def segments(img: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """S = {s_k}: the image masked to each object, uint8 (N, 64, 64, 3), black elsewhere."""
+    return img[None] * masks[..., None]
+
+
+def render_segment(world: World, block: Block) -> tuple[np.ndarray, np.ndarray]:
+    """Algorithm 1, line 7: observe an action as a segment.  ``world`` must be empty but for room
+    for one ``block.shape``; the block is held at its pose alone in the scene.  Returns
+    (segment uint8 (64, 64, 3), mask bool (64, 64))."""
+    world.reset([block])
+    mask = world.masks()[0]
+    return segments(world.render(), mask[None])[0], mask
+
+
+# ----------------------------------------------------------------------------------------------
+# Sampling a training pair
+# ----------------------------------------------------------------------------------------------
+def random_rgb(rng: np.random.Generator) -> np.ndarray:
+    return np.array(colorsys.hsv_to_rgb(rng.uniform(0, 1), rng.uniform(0.5, 1), rng.uniform(0.5, 1)))
+
+
+def random_yaw(shape: str, rng: np.random.Generator) -> np.ndarray:
+    return yaw_quat(0.0 if shape == "horizontal_rectangle" else rng.uniform(0, np.pi))
+
+
+def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4) -> dict:
+    """Sample one (I0, I1) pair; ``world`` needs capacity for K blocks of every shape.
+    Returns unpadded arrays (N = number of blocks, held block first) and a few counters."""
+    n_rest = int(rng.integers(1, max_resting + 1))
+    shapes = [SHAPES[i] for i in rng.integers(0, 3, n_rest + 1)]  # shapes[0] is the held block
+    rest = [Block(s, [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0), float(z)], random_yaw(s, rng), random_rgb(rng))
+            for z, s in enumerate(shapes[1:])]
+    held = Block(shapes[0], [0, PARK_Y, 20.0], random_yaw(shapes[0], rng), random_rgb(rng))
+    world.reset([held] + rest)
+    world.hold(0)  # the held block waits out of view while the platform settles
+    steps_rest = world.settle(max_steps=2000)
+    settled = world.blocks()
+    for tries in range(1, 101):
+        if rng.random() < 0.5:  # above an existing block
+            b = settled[1 + int(rng.integers(n_rest))]
+            # differs from the original (z = b.z + U(0.4, 0.8), which always overlaps and is resampled):
+            # the 0.4-0.8 gap is measured from b's centre to the held block's bottom face plus 0.4.
+            pos = [b.pos[0], b.pos[1], b.pos[2] + 0.8 + rng.uniform(0.0, 0.4)]
+        else:
+            pos = [rng.uniform(-1.75, 1.75), rng.uniform(-0.5, 0), rng.uniform(0, 3)]
+        held.pos = np.array(pos)
+        world.set_block(0, held)
+        world.hold(0)
+        if not world.overlaps(0):
+            break
+    I0, M0, S0 = world.render(), world.masks(), world.blocks()
+    world.release(0)
+    steps_drop = world.settle(max_steps=1000)
+    I1, M1, S1 = world.render(), world.masks(), world.blocks()
+    return dict(I0=I0, I1=I1, M0=M0, M1=M1, S0=S0, S1=S1, steps=steps_rest + steps_drop, tries=tries)
+
+
+def pad_pair(p: dict) -> dict:
+    """Pad one ``sample_pair`` result to K objects: the arrays stored in a shard."""
+    n = len(p["S0"])
+    out = {"I0": p["I0"], "I1": p["I1"], "valid": np.arange(K) < n,
+           "M0": np.zeros((K, IMG, IMG), bool), "M1": np.zeros((K, IMG, IMG), bool),
+           "shape": np.full(K, -1, np.int8), "rgb": np.zeros((K, 3), np.float32)}
+    out["M0"][:n], out["M1"][:n] = p["M0"], p["M1"]
+    for t in "01":
+        out["pos" + t], out["quat" + t] = np.zeros((K, 3), np.float32), np.zeros((K, 4), np.float32)
+        for k, b in enumerate(p["S" + t]):
+            out["pos" + t][k], out["quat" + t][k] = b.pos, b.quat
+    for k, b in enumerate(p["S0"]):
+        out["shape"][k], out["rgb"][k] = SHAPES.index(b.shape), b.rgb
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Dataset: shards on disk, generation with workers, resume, loading
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class DataConfig:
+    """Generate (I0, I1) training pairs of the block world."""
+    n: int = 2000
+    "number of pairs"
+    out: str = "data/train"
+    "output folder (shards + config.json); an interrupted run resumes here"
+    seed: int = 0
+    "pair i is sampled from numpy Generator([seed, i]): data depends on the seed only"
+    workers: int = 2
+    "processes (one MuJoCo world and GL context each)"
+    shard: int = 500
+    "pairs per shard file"
+    shadows: bool = False
+    "render shadow maps (the goal images have them; ~2x slower per frame here, see README)"
+    compare_goals: str = ""
+    "instead of generating: re-render every goal set under this folder and compare with its png/masks"
+    figure: str = "results/compare_goals.png"
+    "with --compare-goals: where the original | ours picture goes"
+
+
+DATA_PRESETS = {"tiny": dict(n=256, out="data/tiny", shard=128), "paper": dict(n=60000, out="data/train")}
+_STORED = ("n", "seed", "shard", "shadows")  # config fields that define the data
+
+
+def _gen_shard(args) -> tuple[int, float, int]:
+    cfg, idx, path = args
+    world = _worker_world(cfg.shadows)
+    lo, hi = idx * cfg.shard, min((idx + 1) * cfg.shard, cfg.n)
+    pairs, steps = [], 0
+    for i in range(lo, hi):
+        p = sample_pair(world, np.random.default_rng([cfg.seed, i]))
+        steps += p["steps"]
+        pairs.append(pad_pair(p))
+    arrays = {k: np.stack([p[k] for p in pairs]) for k in pairs[0]}
+    arrays["M0"] = np.packbits(arrays["M0"], axis=-1)  # (S, K, 64, 8): masks stored as bits
+    arrays["M1"] = np.packbits(arrays["M1"], axis=-1)
+    atomic_write(path, lambda p: np.savez(open(p, "wb"), **arrays))
+    return idx, hi - lo, steps
+
+
+_WORLD = None
+
+
+def _worker_world(shadows: bool) -> World:
+    global _WORLD
+    if _WORLD is None or _WORLD.shadows != shadows:
+        _WORLD = World(K, shadows=shadows)
+    return _WORLD
+
+
+def shard_paths(cfg: DataConfig) -> list[Path]:
+    return [Path(cfg.out) / f"shard_{i:05d}.npz" for i in range((cfg.n + cfg.shard - 1) // cfg.shard)]
+
+
+def generate(cfg: DataConfig) -> None:
+    """Write ``cfg.n`` pairs as shards under ``cfg.out``; skips shards already there (resume)."""
+    if cfg.n <= 0:
+        raise UserError(f"--n must be a positive number of pairs, got {cfg.n}")
+    if cfg.shard <= 0 or cfg.workers <= 0:
+        raise UserError("--shard and --workers must be positive")
+    out = Path(cfg.out)
+    meta = {k: getattr(cfg, k) for k in _STORED}
+    if (out / "config.json").exists():
+        old = json.loads((out / "config.json").read_text())
+        if {k: old.get(k) for k in _STORED} != meta:
+            raise UserError(f"{out} holds another dataset ({ {k: old.get(k) for k in _STORED} }); "
+                            f"use another --out, or delete {out} to regenerate")
+    elif out.exists() and any(out.glob("shard_*.npz")):
+        raise UserError(f"{out} has shards but no config.json: use another --out or delete it")
+    write_json(out / "config.json", meta)
+    todo = [(cfg, i, p) for i, p in enumerate(shard_paths(cfg)) if not p.exists()]
+    done = cfg.n - sum(min(cfg.shard, cfg.n - i * cfg.shard) for _, i, _ in todo)
+    if done:
+        print(f"resuming: {done} of {cfg.n} pairs already in {out}")
+    prog = Progress(cfg.n, start=done, unit="pairs", name="pairs")
+    t0, steps = time.time(), 0
+    if cfg.workers == 1:
+        results = map(_gen_shard, todo)
+    else:
+        import multiprocessing as mp
+        pool = mp.get_context("spawn").Pool(cfg.workers)
+        results = pool.imap_unordered(_gen_shard, todo)
+    for _, n, s in results:
+        done, steps = done + n, steps + s
+        prog.update(done, force=done == cfg.n, shards=f"{len(list(out.glob('shard_*.npz')))}/{len(shard_paths(cfg))}")
+    if cfg.workers > 1:
+        pool.close()
+    dt = time.time() - t0
+    if todo:
+        n_new = sum(min(cfg.shard, cfg.n - i * cfg.shard) for _, i, _ in todo)
+        print(f"generated {n_new} pairs in {dt:.1f}s: {n_new / dt:.1f} pairs/s with {cfg.workers} workers, "
+              f"{steps / n_new:.0f} physics steps per pair")
+    print(f"dataset {out}  pairs {cfg.n}  shards {len(shard_paths(cfg))}")
+
+
+def load_dataset(folder) -> dict[str, np.ndarray]:
+    """All shards of a dataset folder as numpy arrays (masks unpacked to bool (P, K, 64, 64))."""
+    folder = Path(folder)
+    if not (folder / "config.json").exists():
+        raise UserError(f"no dataset at {folder} (no config.json): make one with "
+                        f"`python data.py --out {folder}` (or --tiny)")
+    cfg = json.loads((folder / "config.json").read_text())
+    paths = shard_paths(DataConfig(n=cfg["n"], shard=cfg["shard"], out=str(folder)))
+    missing = [p.name for p in paths if not p.exists()]
+    if missing:
+        raise UserError(f"{folder} is incomplete ({len(missing)} of {len(paths)} shards missing): "
+                        f"rerun `python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to finish it")
+    parts = []
+    for p in paths:
+        try:
+            with np.load(p) as z:
+                parts.append({k: z[k] for k in z.files})
+        except Exception as e:  # zipfile / pickle / value errors all mean the same to a user
+            raise UserError(f"corrupt shard {p} ({type(e).__name__}): delete it and rerun "
+                            f"`python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to remake it")
+    out = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+    for m in ("M0", "M1"):
+        out[m] = np.unpackbits(out[m], axis=-1, count=IMG).astype(bool)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Goals: the public goal towers, and checking that our world renders them as the authors did
+# ----------------------------------------------------------------------------------------------
+def goal_sets(folder) -> list[Path]:
+    """``folder`` itself if it holds goals.json, else its sub-folders that do."""
+    folder = Path(folder)
+    if (folder / "goals.json").exists():
+        return [folder]
+    sets = sorted(p.parent for p in folder.glob("*/goals.json"))
+    if not sets:
+        raise UserError(f"no goals.json in {folder} or its sub-folders: point at a goal set such as ../shared/goals/pyramid")
+    return sets
+
+
+def load_goals(set_dir) -> list[dict]:
+    """A goal set as a list of {id, blocks: [Block], image: uint8 or None, masks: bool or None}."""
+    set_dir = Path(set_dir)
+    path = set_dir / "goals.json"
+    if not path.exists():
+        raise UserError(f"{set_dir} has no goals.json: point at a goal set such as ../shared/goals/pyramid")
+    try:
+        meta = json.loads(path.read_text())
+        masks = np.load(set_dir / "masks.npz") if (set_dir / "masks.npz").exists() else None
+        goals = []
+        for g in meta["goals"]:
+            try:
+                blocks = [Block(b["shape"], b["pos"], b["quat"], b["rgb"]) for b in g["blocks"]]
+            except UserError as e:
+                raise UserError(f"{path}, goal {g.get('id')}: {e}")
+            img = set_dir / g.get("image", f"{g['id']}.png")
+            goals.append({"id": g["id"], "blocks": blocks,
+                          "image": read_png(img)[..., :3] if img.exists() else None,
+                          "masks": masks[str(g["id"])] if masks is not None and str(g["id"]) in masks else None})
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"malformed goal file {path} ({type(e).__name__}: {e}); each goal needs "
+                        f"id and blocks with shape, pos, quat, rgb")
+    return goals
+
+
+def compare_goals(folder, figure: str, shadows: bool = True) -> tuple[float, float]:
+    """Re-render every goal from its json state and compare with its png and masks."""
+    ious, maes, rows, n = [], [], [], 0
+    for set_dir in goal_sets(folder):
+        goals = load_goals(set_dir)
+        cap = {s: max(sum(b.shape == s for b in g["blocks"]) for g in goals) for s in SHAPES}
+        world = World(cap, shadows=shadows)
+        s_iou, s_mae = [], []
+        for g in goals:
+            world.reset(g["blocks"])
+            img, m = world.render(), world.masks()
+            if g["image"] is not None:
+                s_mae.append(np.abs(img.astype(float) - g["image"]).mean())
+            if g["masks"] is not None:
+                inter = (m & g["masks"]).sum((1, 2))
+                union = (m | g["masks"]).sum((1, 2))
+                s_iou.extend((inter / np.maximum(union, 1))[union > 0])
+            if len(rows) < 12 and g is goals[0] or (len(rows) < 12 and g is goals[1]):
+                rows.append([g["image"] if g["image"] is not None else img * 0, img])
+        world.close()
+        n += len(goals)
+        ious += s_iou
+        maes += s_mae
+        print(f"set {set_dir.name:26s} goals {len(goals):3d}  mask_iou {np.mean(s_iou):.4f}  pixel_mae {np.mean(s_mae):.3f}")
+    if figure:
+        pairs = [np.concatenate(r, 1) for r in rows]
+        write_png(figure, image_grid([pairs[i:i + 3] for i in range(0, len(pairs), 3)]))
+        print(f"wrote {figure} (original | ours)")
+    print(f"goals {n}  mask_iou {np.mean(ious):.4f}  pixel_mae {np.mean(maes):.3f}")
+    return float(np.mean(ious)), float(np.mean(maes))
+
+
+def main(argv=None):
+    cfg = cli(DataConfig, DATA_PRESETS, argv, description=__doc__.split("\n")[0])
+    if cfg.compare_goals:
+        compare_goals(cfg.compare_goals, cfg.figure)
+    else:
+        generate(cfg)
+
+
+if __name__ == "__main__":
+    main_guard(main)
