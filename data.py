@@ -180,8 +180,10 @@ def fmt_time(s: float) -> str:
 class Progress:
     """Prints one fixed-format line at most every ``every`` seconds: step, metrics, rate, ETA."""
 
-    def __init__(self, total: int, start: int = 0, unit: str = "it", every: float = 5.0, name: str = "step"):
+    def __init__(self, total: int, start: int = 0, unit: str = "it", every: float = 5.0, name: str = "step",
+                 budget_s: float = float("inf")):
         self.total, self.start, self.unit, self.every, self.name = total, start, unit, every, name
+        self.budget_s = budget_s  # a wall-clock limit caps the ETA
         self.t0 = self.last = time.time()
 
     def rate(self, done: int) -> float:
@@ -193,7 +195,7 @@ class Progress:
             return False
         self.last = now
         r = self.rate(done)
-        eta = (self.total - done) / r if r > 0 else float("inf")
+        eta = min((self.total - done) / r if r > 0 else float("inf"), self.budget_s - (now - self.t0))
         ms = "  ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
         eta_s = fmt_time(eta) if eta != float("inf") else "?"
         print(f"{self.name} {done:>7d}/{self.total}  {ms}  {r:7.1f} {self.unit}/s  eta {eta_s}", flush=True)

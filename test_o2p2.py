@@ -1,0 +1,439 @@
+"""test_o2p2.py -- smoke tests that fail when the world or the model is wrong.
+
+    pytest            # these tests plus every module's doctests (pytest.ini), a few minutes on 2 cores
+"""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import data
+import plan
+import train
+from data import Block, UserError, World
+
+HERE = Path(__file__).resolve().parent
+
+
+def run(*args, cwd=HERE):
+    """Run a script as a user would; returns (exit code, stdout + stderr)."""
+    p = subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+    return p.returncode, p.stdout + p.stderr
+
+
+def bottom_z(b: Block) -> float:
+    return b.pos[2] - data.HALF[b.shape][2]
+
+
+# ---------------------------------------------------------------------------------------------
+# The block world (issue: data.py)
+# ---------------------------------------------------------------------------------------------
+def test_dropped_block_rests_on_floor_then_on_block():
+    w = World(2)
+    w.reset([Block("cube", [0.0, -0.2, 1.0])])
+    w.settle(max_steps=2000)
+    (b,) = w.blocks()
+    assert abs(bottom_z(b) - data.FLOOR_Z) < 0.01, b.pos  # on the floor: not sunk, not floating
+    w.reset([b, Block("cube", [0.05, -0.2, 2.0])])
+    w.settle(max_steps=2000)
+    lower, upper = w.blocks()
+    assert abs(bottom_z(upper) - (lower.pos[2] + 0.4)) < 0.01, (lower.pos, upper.pos)  # on top of it
+    assert abs(upper.pos[0] - 0.05) < 0.05  # it did not slide off
+    assert min((c.dist for c in w.data.contact[:w.data.ncon]), default=0) > -0.01  # nothing inside anything
+
+
+def test_held_block_does_not_move_until_released():
+    w = World(2)
+    w.reset([Block("tetrahedron", [1.2, -0.2, 1.5], data.yaw_quat(0.7)), Block("cube", [0.0, -0.2, -0.1])])
+    w.hold(0)
+    before = w.blocks()[0]
+    w.step(500)  # one second
+    held = w.blocks()[0]
+    np.testing.assert_allclose(held.pos, before.pos, atol=1e-9)
+    np.testing.assert_allclose(held.quat, before.quat, atol=1e-9)
+    w.release(0)
+    w.settle(max_steps=2000)
+    assert abs(bottom_z(w.blocks()[0]) - data.FLOOR_Z) < 0.01  # once let go it falls to the floor
+
+
+def test_masks_cover_their_block_and_no_other():
+    # a red cube in front of (nearer the camera than) a green rectangle, overlapping in the image
+    red, green = np.array([1.0, 0.1, 0.1]), np.array([0.1, 1.0, 0.1])
+    w = World.from_blocks([Block("cube", [0.3, 0.5, -0.1], rgb=red), Block("horizontal_rectangle", [0.0, -0.5, -0.1], rgb=green)])
+    img, (m_red, m_green) = w.render().astype(int), w.masks()
+    reddish, greenish = img[..., 0] > img[..., 1] + 60, img[..., 1] > img[..., 0] + 60
+    assert m_red.sum() > 50 and m_green.sum() > 50
+    inner = lambda m: m & np.roll(m, 1, 0) & np.roll(m, -1, 0) & np.roll(m, 1, 1) & np.roll(m, -1, 1)
+    # inside its one-pixel rim (the original's dilation) a mask holds its block and nothing else
+    assert reddish[inner(m_red)].mean() > 0.97 and greenish[inner(m_green)].mean() > 0.97
+    assert not reddish[inner(m_green)].any() and not greenish[inner(m_red)].any()
+    assert (reddish & ~m_red).sum() == 0 and (greenish & ~m_green).sum() == 0  # every coloured pixel is covered
+    w_alone = World.from_blocks([Block("horizontal_rectangle", [0.0, -0.5, -0.1], rgb=green)])
+    assert w_alone.masks()[0].sum() > m_green.sum() + 20  # occlusion: the cube hides part of it
+
+
+def test_one_block_renders_where_the_camera_says():
+    x, z = 1.0, -0.1
+    w = World.from_blocks([Block("cube", [x, 0.0, z])])
+    (m,) = w.masks()
+    f = 32 / np.tan(np.radians(45 / 2))  # pinhole focal length in 64-pixel units, fovy 45
+    u = 32 + f * x / 5.0 - 0.5  # camera at y = 5: depth 5; pixel centres at i + 0.5
+    v = 32 - f * (z - 1.0) / 5.0 - 0.5  # +z is up in the image
+    rows, cols = np.nonzero(m)
+    assert abs(cols.mean() - u) < 1.5 and abs(rows.mean() - v) < 2.0, (cols.mean(), u, rows.mean(), v)
+    assert rows.max() - rows.min() > 8  # a block, not a speck
+
+
+def test_same_seed_same_data_whatever_the_workers(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    data.generate(data.DataConfig(n=6, out=str(a), shard=3, workers=1, seed=3))
+    data.generate(data.DataConfig(n=6, out=str(b), shard=3, workers=2, seed=3))
+    da, db = data.load_dataset(a), data.load_dataset(b)
+    for k in da:
+        np.testing.assert_array_equal(da[k], db[k], err_msg=k)
+    assert not np.array_equal(da["I0"][0], da["I0"][1])
+    assert da["valid"].sum(1).min() >= 2  # a held block and at least one resting block
+
+
+def test_generation_resumes_and_rejects_bad_input(tmp_path):
+    out = tmp_path / "d"
+    rc, log = run("data.py", "--n", "4", "--shard", "2", "--workers", "1", "--out", str(out))
+    assert rc == 0, log
+    first = (out / "shard_00000.npz").read_bytes()
+    (out / "shard_00001.npz").unlink()  # as if interrupted
+    rc, log = run("data.py", "--n", "4", "--shard", "2", "--workers", "1", "--out", str(out))
+    assert rc == 0 and "resuming: 2 of 4" in log, log
+    assert (out / "shard_00000.npz").read_bytes() == first
+
+    rc, log = run("data.py", "--n", "0", "--out", str(tmp_path / "e"))
+    assert rc == 2 and "--n must be a positive" in log and "Traceback" not in log
+    rc, log = run("data.py", "--n", "6", "--shard", "2", "--out", str(out))
+    assert rc == 2 and "holds another dataset" in log and "Traceback" not in log
+    (out / "shard_00001.npz").write_bytes(b"not a zip")
+    with pytest.raises(data.UserError, match="corrupt shard"):
+        data.load_dataset(out)
+
+
+def test_goal_file_with_unknown_shape_is_refused(tmp_path):
+    goal = {"goals": [{"id": 0, "blocks": [{"shape": "sphere", "pos": [0, 0, 0], "quat": [1, 0, 0, 0], "rgb": [1, 0, 0]}]}]}
+    (tmp_path / "goals.json").write_text(json.dumps(goal))
+    rc, log = run("data.py", "--compare-goals", str(tmp_path), "--figure", "")
+    assert rc == 2 and "unknown shape 'sphere'" in log and "Traceback" not in log, log
+
+
+def test_our_world_renders_the_public_goals():
+    shared = HERE.parent / "shared/goals/stacked"
+    if not shared.exists():
+        pytest.skip("../shared/goals not present")
+    iou, mae = data.compare_goals(shared, figure="")
+    assert iou > 0.98 and mae < 1.5
+
+
+# ---------------------------------------------------------------------------------------------
+# The model and its training (issue: perceive/physics/render/train)
+# ---------------------------------------------------------------------------------------------
+def vgg_state_dict():
+    """A made-up state dict in torchvision's vgg16().features layout (first 16 entries)."""
+    torch.manual_seed(0)
+    sd, c_in = {}, 3
+    for i, c in [(0, 64), (2, 64), (5, 128), (7, 128), (10, 256), (12, 256), (14, 256)]:
+        sd[f"{i}.weight"], sd[f"{i}.bias"] = torch.randn(c, c_in, 3, 3) * 0.05, torch.zeros(c)
+        c_in = c
+    return sd
+
+
+def test_vgg_loader_accepts_torchvision_layout_and_rejects_others(tmp_path):
+    good, full, bad = tmp_path / "good.pth", tmp_path / "full.pth", tmp_path / "bad.pth"
+    torch.save(vgg_state_dict(), good)
+    torch.save({"features." + k: v for k, v in vgg_state_dict().items()}, full)  # whole vgg16() layout
+    wrong = vgg_state_dict()
+    wrong["2.weight"] = torch.zeros(32, 64, 3, 3)
+    torch.save(wrong, bad)
+    for p in (good, full):
+        vgg = train.load_vgg(str(p))
+        assert tuple(vgg(torch.rand(1, 3, 64, 64)).shape) == (1, 128, 32, 32)  # relu2_2
+    torch.testing.assert_close(train.load_vgg(str(good)).features[2].weight, vgg_state_dict()["2.weight"])
+    with pytest.raises(data.UserError, match="wrong shapes at"):
+        train.load_vgg(str(bad))
+    (tmp_path / "junk.pth").write_text("hello")
+    with pytest.raises(data.UserError, match="not a torch weights file"):
+        train.load_vgg(str(tmp_path / "junk.pth"))
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    data.generate(data.DataConfig(n=48, out=str(out), shard=24, workers=2, seed=1))
+    return out
+
+
+def test_each_module_gets_only_its_own_loss(tiny_data):
+    cfg = train.TrainConfig(D=16, percept_width=4, physics_hidden=16, render_width=4)
+    model = train.O2P2(cfg)
+    b = train.Pairs(str(tiny_data)).batch(np.arange(4), "cpu")
+    out = model(b["S0"], b["valid"])
+    l2_1, _ = train.image_losses(out["I1_hat"], b["I1"], None, 0.0)
+    l2_1.backward()  # L_physics alone: reaches physics and renderer, not perception
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.percept.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.physics.parameters())
+    model.zero_grad(set_to_none=True)
+    out = model(b["S0"], b["valid"])
+    train.image_losses(out["I0_hat"], b["I0"], None, 0.0)[0].backward()  # L_percept alone
+    assert all(p.grad is None for p in model.physics.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.percept.parameters())
+
+
+def test_a_few_training_steps_lower_the_loss(tiny_data, tmp_path):
+    cfg = train.TrainConfig(data=str(tiny_data), out=str(tmp_path / "run"), heldout=8, D=32, percept_width=4,
+                            physics_hidden=32, render_width=4, batch=8, steps=150, vgg="none", save_every=1e9)
+    torch.manual_seed(0)
+    untrained = train.evaluate(train.O2P2(cfg), train.Pairs(cfg.data), np.arange(40, 48), "cpu")
+    trained = train.train(cfg)
+    assert trained["mse_I0"] < 0.7 * untrained["mse_I0"]
+    assert trained["mse_I1"] < 0.7 * untrained["mse_I1"]
+    run_dir = Path(cfg.out)
+    for f in ("ckpt.pt", "config.json", "metrics.json", "grid.png", "loss.png", "metrics.jsonl"):
+        assert (run_dir / f).exists(), f
+    model = train.load_model(run_dir / "ckpt.pt")
+    assert model.percept.D == 32
+
+    # resuming continues from the saved step; another config's checkpoint is refused
+    torch.save(vgg_state_dict(), tmp_path / "vgg.pth")  # the perceptual loss path, on made-up weights
+    cfg2 = train.TrainConfig(**{**cfg.__dict__, "steps": 152, "vgg": str(tmp_path / "vgg.pth")})
+    train.train(cfg2)
+    assert torch.load(run_dir / "ckpt.pt", weights_only=True)["step"] == 152
+    rc, log = run("train.py", "--data", cfg.data, "--out", cfg.out, "--heldout", "8", "--D", "48", "--steps", "1", "--vgg", "none")
+    assert rc == 2 and "was trained with" in log and "Traceback" not in log, log
+
+
+def test_train_bad_input_is_one_clear_line(tmp_path):
+    rc, log = run("train.py", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "r"))
+    assert rc == 2 and "no dataset at" in log and "Traceback" not in log, log
+    (tmp_path / "v.pth").write_text("not weights")
+    rc, log = run("train.py", "--data", str(tmp_path / "nothing"), "--vgg", str(tmp_path / "v.pth"))
+    assert rc == 2 and "not a torch weights file" in log and "Traceback" not in log, log
+    with pytest.raises(data.UserError, match="no checkpoint at"):
+        train.load_model(tmp_path / "missing.pt")
+    (tmp_path / "bad.pt").write_bytes(b"junk")
+    with pytest.raises(data.UserError, match="not an O2P2 checkpoint"):
+        train.load_model(tmp_path / "bad.pt")
+
+
+# ---------------------------------------------------------------------------------------------
+# Planning (issue: plan.py)
+# ---------------------------------------------------------------------------------------------
+GOALS = Path(__file__).resolve().parent.parent / "shared/goals"
+
+
+# -- the metric --------------------------------------------------------------------------------
+def _tower():
+    return [Block("cube", [-0.6, -0.25, -0.1], rgb=[1, 0, 0]), Block("cube", [0.6, -0.25, -0.1], rgb=[0, 1, 0]),
+            Block("horizontal_rectangle", [0, -0.25, 0.7], rgb=[0, 0, 1]), Block("tetrahedron", [0, -0.25, 1.5], rgb=[1, 1, 0])]
+
+
+def test_metric_exact_build_succeeds_and_small_offset_passes():
+    goal = _tower()
+    assert plan.score_build(goal, goal)["success"]
+    built = [Block(b.shape, b.pos + [0.1, 0.05, -0.05], b.quat, np.clip(b.rgb + 0.05, 0, 1)) for b in goal]
+    r = plan.score_build(goal, built)
+    assert r["success"] and 0 < r["max_error"] < 0.02
+
+
+def test_metric_swapped_shape_fails():
+    goal = _tower()
+    built = [Block("tetrahedron" if b.shape == "cube" else b.shape, b.pos, b.quat, b.rgb) for b in goal]
+    r = plan.score_build(goal, built)
+    assert not r["success"] and r["max_error"] == 0 and not r["shapes_ok"]
+
+
+def test_metric_large_offset_fails_and_missing_block_fails():
+    goal = _tower()
+    far = [Block(b.shape, b.pos + [1.0, 0, 0], b.quat, b.rgb) for b in goal]
+    assert not plan.score_build(goal, far)["success"]  # error 1/3 > 0.2
+    r = plan.score_build(goal, goal[:3])
+    assert not r["success"] and r["max_error"] == float("inf")
+
+
+def test_metric_does_not_depend_on_the_order_of_the_built_blocks():
+    rng = np.random.default_rng(0)
+    goal = _tower()
+    built = [Block(b.shape, b.pos + rng.normal(0, 0.3, 3), b.quat, b.rgb) for b in goal]
+    built.append(Block("tetrahedron", built[0].pos, rgb=built[0].rgb))  # an exact tie with block 0 (other shape)
+    ref = plan.match_blocks(goal, built)
+    for _ in range(10):
+        p = rng.permutation(len(built))
+        got = plan.match_blocks(goal, [built[i] for i in p])
+        assert [m["error"] for m in got] == [m["error"] for m in ref]
+        assert [p[m["built"]] for m in got] == [m["built"] for m in ref]  # the same built blocks
+        assert plan.score_build(goal, [built[i] for i in p])["success"] == plan.score_build(goal, built)["success"]
+
+
+def test_accuracy_curve_is_monotone():
+    res = [dict(max_error=e, shapes_ok=True) for e in (0.001, 0.03, 0.15, 0.4)] + [dict(max_error=0.0, shapes_ok=False)]
+    acc = [a for _, a in plan.accuracy_curve(res)]
+    assert acc == sorted(acc) and acc[-1] == 0.8
+
+
+# -- CEM ---------------------------------------------------------------------------------------
+def test_cem_narrows_on_a_quadratic():
+    opt = np.array([0.7, -1.2, 2.0])
+    d0 = plan.BoxGaussian([-3] * 3, [3] * 3)
+    r = plan.cem(lambda x: ((x - opt) ** 2).sum(1), d0, np.random.default_rng(0), iters=5, samples=300, elite_frac=0.1)
+    spread = [h["x"].std(0).mean() for h in r["history"]]
+    assert spread[-1] < 0.2 * spread[0]  # the distribution narrows
+    assert np.abs(r["dist"].mean - opt).max() < 0.05  # its mean approaches the optimum
+    assert r["cost"] < 0.01
+
+
+def test_action_cem_finds_shape_and_position():
+    lo, hi = plan.action_ranges(plan.PlanConfig())
+    want = np.array([2, 1.0, -0.2, 1.5, 0.0, 0.2, 0.8, 0.4])
+    cost = lambda a: (a[:, 0] != 2) * 10.0 + ((a[:, 1:4] - want[1:4]) ** 2).sum(1) + ((a[:, 5:] - want[5:]) ** 2).sum(1)
+    r = plan.cem(cost, plan.ActionDist(lo, hi), np.random.default_rng(0), iters=5, samples=300)
+    assert r["x"][0] == 2 and r["cost"] < 0.05
+    assert r["dist"].probs.min() >= 0.02 / (1 + 2 * 0.02) - 1e-9  # the floor: no shape ever at probability 0
+
+
+# -- Algorithm 1 ---------------------------------------------------------------------------------
+def test_algorithm1_with_stubs_picks_the_argmin_and_removes_the_goal():
+    S_goal = torch.tensor([[0.0, 0.0], [5.0, 5.0], [9.0, 0.0]])  # 3 "goal objects" in a 2-d space
+    candidates = np.array([[0, 4.8, 5.1, 0, 0, 0, 0, 0], [0, 0.5, 0.5, 0, 0, 0, 0, 0],
+                           [0, 8.0, 0.0, 0, 0, 0, 0, 0], [0, 20.0, 20.0, 0, 0, 0, 0, 0]])
+    executed = []
+    steps = plan.algorithm1(
+        S_goal, percept=lambda S: S, physics_new=lambda O: O[:, 0],
+        observe=lambda a: torch.as_tensor(a[:, 1:3], dtype=torch.float32),
+        segment_placed=lambda: torch.zeros(0, 2), execute=lambda a: executed.append(a[1:3].tolist()),
+        search=lambda cost: cost(candidates))
+    assert executed == [[4.8, 5.1], [0.5, 0.5], [8.0, 0.0]]  # distances 0.22, 0.71, then 1.0
+    assert [s["goal_object"] for s in steps] == [1, 0, 2]
+    assert steps[0]["d"] == pytest.approx(np.hypot(0.2, 0.1))
+
+
+# -- line 6 and the learned model ------------------------------------------------------------------
+def test_fast_segments_equal_data_render_segment():
+    r = plan.ActionRenderer(fast=True)
+    assert r.fast
+    lo, hi = plan.action_ranges(plan.PlanConfig())
+    A = plan.ActionDist(lo, hi).sample(np.random.default_rng(3), 40)
+    A[:3, 1] = [-2.9, 2.9, 0.0]  # partly out of view / at the edge
+    A[2, 3] = 3.4
+    seg, mask = r(A)
+    ref = data.World({s: 1 for s in data.SHAPES})
+    for a, s, m in zip(A, seg, mask):
+        s_ref, m_ref = data.render_segment(ref, plan.action_block(a))
+        assert (m == m_ref).all() and (s == s_ref).all()
+    r.close()
+    ref.close()
+
+
+def _tiny_model():
+    import train
+    torch.manual_seed(0)
+    return train.O2P2(train.TrainConfig(D=16, percept_width=4, physics_hidden=32, render_width=4)).eval()
+
+
+def test_fast_physics_row_equals_the_full_module():
+    model = _tiny_model()
+    O = torch.randn(7, 4, 16)
+    fast = plan.Learned(model, fast_physics=True).physics_new(O)
+    with torch.no_grad():
+        full = model.physics(O, None)[:, 0]
+    assert fast.shape == (7, 16) and torch.allclose(fast, full, atol=1e-5)
+    assert torch.equal(plan.Learned(model, physics=False).physics_new(O), O[:, 0])  # No physics: O_bar = O
+
+
+def test_learned_method_runs_end_to_end_on_one_goal():
+    goal = data.load_goals(GOALS / "bridge")[0]
+    goal = {**goal, "blocks": goal["blocks"][:2], "masks": goal["masks"][:2]}
+    cfg = plan.PlanConfig(iters=2, samples=16)
+    ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(_tiny_model()), plan.ActionRenderer())
+    steps = ep.run()
+    assert len(steps) == 2 and len(ep.placed) == 2 and sorted(s["goal_object"] for s in steps) == [0, 1]
+    assert all(len(s["samples"]) == 32 for s in steps)
+
+
+# -- the oracle builds a one-block goal -------------------------------------------------------------
+def test_oracle_objects_builds_a_one_block_goal():
+    goal = {"id": "one", "blocks": [Block("cube", [0.6, -0.25, -0.1], data.yaw_quat(0.3), [0.9, 0.3, 0.1])],
+            "image": None, "masks": None}  # rendered from its state
+    cfg = plan.PlanConfig(method="oracle-objects", oracle_iters=3, oracle_samples=60)
+    ep = plan.Episode("oracle-objects", goal, cfg, np.random.default_rng(0), None, None)
+    ep.run()
+    r = plan.score_build(goal["blocks"], ep.placed)
+    assert r["success"], r
+    assert r["max_error"] < 0.1
+
+
+# -- bad input ---------------------------------------------------------------------------------------
+def test_unknown_method_lists_the_valid_ones():
+    with pytest.raises(UserError, match="oracle-objects"):
+        plan.main(["--method", "magic", "--goals", str(GOALS / "pyramid")])
+
+
+def test_goals_folder_without_goals_json(tmp_path):
+    with pytest.raises(UserError, match="goals.json"):
+        plan.main(["--method", "oracle-objects", "--goals", str(tmp_path)])
+
+
+def test_missing_or_bad_checkpoint(tmp_path):
+    with pytest.raises(UserError, match="no checkpoint"):
+        plan.main(["--checkpoint", str(tmp_path / "nope.pt"), "--goals", str(GOALS / "pyramid")])
+    bad = tmp_path / "bad.pt"
+    bad.write_text("not a checkpoint")
+    with pytest.raises(UserError, match="checkpoint"):
+        plan.main(["--checkpoint", str(bad), "--goals", str(GOALS / "pyramid")])
+
+
+def test_main_guard_prints_one_line(capsys):
+    with pytest.raises(SystemExit) as e:
+        data.main_guard(lambda: plan.main(["--method", "magic"]))
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: unknown method 'magic'") and "\n" not in err
+
+
+def test_cli_presets():
+    assert plan.main.__module__ == "plan"
+    cfg = data.cli(plan.PlanConfig, plan.PRESETS, ["--paper"])
+    assert (cfg.iters, cfg.samples, cfg.elite_frac) == (5, 1000, 0.1)
+    cfg = data.cli(plan.PlanConfig, plan.PRESETS, ["--tiny", "--samples", "7"])
+    assert (cfg.iters, cfg.samples) == (2, 7)
+
+
+def test_random_goal_is_stable():
+    g = plan.random_goal(np.random.default_rng(0), 3)
+    assert len(g["blocks"]) == 3 and g["image"].shape == (64, 64, 3) and g["masks"].shape == (3, 64, 64)
+    w = data.World.from_blocks(g["blocks"])
+    w.settle(500)
+    assert max(np.abs(a.pos - b.pos).max() for a, b in zip(w.blocks(), g["blocks"])) < 0.05
+
+
+def test_random_goals_save_and_load_as_a_set(tmp_path):
+    goals = [{**plan.random_goal(np.random.default_rng(1), 2), "id": 0}]
+    plan.save_goal_set(goals, tmp_path / "mine")
+    back = data.load_goals(tmp_path / "mine")
+    assert len(back) == 1 and [b.shape for b in back[0]["blocks"]] == [b.shape for b in goals[0]["blocks"]]
+    assert (back[0]["image"] == goals[0]["image"]).all() and (back[0]["masks"] == goals[0]["masks"]).all()
+
+
+def test_goal_source_render_matches_the_files():
+    goal = data.load_goals(GOALS / "pyramid")[0]
+    img, masks = plan.goal_views(goal, plan.PlanConfig(goal_source="render"))
+    inter, union = (masks & goal["masks"]).sum(), (masks | goal["masks"]).sum()
+    assert img.shape == (64, 64, 3) and inter / union > 0.95
+
+
+def test_cli_end_to_end_writes_results_and_the_last_line(tmp_path, capsys):
+    out = tmp_path / "run"
+    plan.main(["--method", "oracle-objects", "--goals", str(GOALS / "air-cube"), "--limit", "1",
+               "--oracle-iters", "2", "--oracle-samples", "20", "--out", str(out)])
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith("accuracy ") and last.endswith(f"method oracle-objects  goals {GOALS / 'air-cube'}")
+    r = json.loads((out / "air-cube" / "0.json").read_text())
+    assert {"success", "errors", "built", "actions", "seconds_per_action"} <= set(r) and len(r["built"]) == 1
+    assert (out / "air-cube.png").exists() and (out / "summary.json").exists()
