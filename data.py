@@ -1,6 +1,6 @@
 """data.py -- the block world of O2P2 (Janner et al., ICLR 2019), Section 4.1, plus shared helpers.
 
-    python data.py --tiny                          # 256 pairs into data/tiny, a few seconds
+    python data.py --tiny                          # 1024 pairs into data/tiny, ~30 s on 2 cores
     python data.py --n 60000 --out data/train      # the paper's training set
     python data.py --compare-goals ../shared/goals # is our world the authors' world?
 
@@ -660,7 +660,7 @@ class DataConfig:
     "with --compare-goals: where the original | ours picture goes"
 
 
-DATA_PRESETS = {"tiny": dict(n=256, out="data/tiny", shard=128), "paper": dict(n=60000, out="data/train")}
+DATA_PRESETS = {"tiny": dict(n=1024, out="data/tiny", shard=256), "paper": dict(n=60000, out="data/train")}
 _STORED = ("n", "seed", "shard", "shadows")  # config fields that define the data
 
 
@@ -732,7 +732,16 @@ def generate(cfg: DataConfig) -> None:
         n_new = sum(min(cfg.shard, cfg.n - i * cfg.shard) for _, i, _ in todo)
         print(f"generated {n_new} pairs in {dt:.1f}s: {n_new / dt:.1f} pairs/s with {cfg.workers} workers, "
               f"{steps / n_new:.0f} physics steps per pair")
+    write_png(out / "samples.png", sample_figure(load_shard(shard_paths(cfg)[0])))
+    print(f"wrote {out / 'samples.png'} (I0 | its masks | I1 | its masks)")
     print(f"dataset {out}  pairs {cfg.n}  shards {len(shard_paths(cfg))}")
+
+
+def sample_figure(d: dict, n: int = 4) -> np.ndarray:
+    """Rows of I0 | its K masks | I1 | its K masks, for the first ``n`` pairs (held block first)."""
+    grey = lambda m: np.repeat(m[..., None].astype(np.uint8) * 255, 3, -1)
+    return image_grid([[d["I0"][i]] + [grey(m) for m in d["M0"][i]] + [d["I1"][i]] + [grey(m) for m in d["M1"][i]]
+                       for i in range(min(n, len(d["I0"])))])
 
 
 def load_dataset(folder) -> dict[str, np.ndarray]:
@@ -750,12 +759,17 @@ def load_dataset(folder) -> dict[str, np.ndarray]:
     parts = []
     for p in paths:
         try:
-            with np.load(p) as z:
-                parts.append({k: z[k] for k in z.files})
+            parts.append(load_shard(p))
         except Exception as e:  # zipfile / pickle / value errors all mean the same to a user
             raise UserError(f"corrupt shard {p} ({type(e).__name__}): delete it and rerun "
                             f"`python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to remake it")
-    out = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+    return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+
+
+def load_shard(path) -> dict[str, np.ndarray]:
+    """One shard's arrays, masks unpacked to bool (P, K, 64, 64)."""
+    with np.load(path) as z:
+        out = {k: z[k] for k in z.files}
     for m in ("M0", "M1"):
         out[m] = np.unpackbits(out[m], axis=-1, count=IMG).astype(bool)
     return out

@@ -143,6 +143,8 @@ class PlanConfig:
     "run --table-methods over the sets under --goals and write results/table1.md"
     table_methods: str = "nophysics,ours,oracle-pixels,oracle-objects"
     "methods for --table, comma-separated"
+    table_out: str = "results/table1.md"
+    "with --table: where the markdown table goes"
     table_sets: str = ""
     "sets for --table, comma-separated names (empty = every set under --goals but air-*)"
     random_goals: int = 0
@@ -350,7 +352,7 @@ class ActionRenderer:
     block's mask at 128 is rgb > 0.  Only the block's projected bounding box is read back from GL
     (reading all 128 x 128 pixels costs more than drawing them), the floor is put back from one
     cached render of the empty scene, and only the window around the block is downsampled.  The
-    result equals ``data.render_segment`` bit for bit (test_plan_draft.py checks it).  Blocks darker
+    result equals ``data.render_segment`` bit for bit (test_o2p2.py checks it).  Blocks darker
     than ``DARK`` (max rgb), whose pixels could read 0, take the slow path; if the block touches
     the edge of the box read back, the whole image is read instead."""
 
@@ -1175,7 +1177,7 @@ def main(argv=None):
     if cfg.figures:
         figures(cfg)
     elif cfg.table:
-        table(cfg)
+        table(cfg, cfg.table_out)
     else:
         run(cfg)
 

@@ -76,8 +76,8 @@ class TrainConfig:
     "training steps (stops earlier at --minutes)"
     minutes: float = 0.0
     "wall-clock budget; 0 = none.  The run saves and evaluates when it is used up"
-    vgg: str = DEFAULT_VGG
-    "VGG16 weights (torchvision features layout), 'download' (torch.hub, needs internet) or 'none' (L2 only)"
+    vgg: str = "auto"
+    "VGG16 weights file (torchvision layout), 'download' (torch.hub), 'none' (L2 only) or 'auto' (../shared/vgg, else download, else none)"
     vgg_weight: float = 2e-7
     "weight of L_VGG beside L2 (paper: 1; these Caffe-scale features are ~255x torchvision's, see README)"
     vgg_batch: int = 8
@@ -99,7 +99,7 @@ class TrainConfig:
 
 
 PRESETS = {
-    "tiny": dict(data="data/tiny", out="runs/tiny", heldout=32, D=64, percept_width=8, physics_hidden=128,
+    "tiny": dict(data="data/tiny", out="runs/tiny", heldout=64, D=64, percept_width=8, physics_hidden=128, vgg_batch=4,
                  render_width=8, batch=16, steps=1500, minutes=4.0, make_data=True),
     "paper": dict(data="data/train", out="runs/paper", heldout=500, steps=200000, minutes=90.0,
                   export="results/o2p2_pretrained.pt"),
@@ -196,6 +196,13 @@ def load_vgg(spec: str) -> VGGFeatures | None:
     """
     if spec in ("", "none"):
         return None
+    if spec == "auto":  # the workplace copy, else torchvision's download, else L2 alone
+        if Path(DEFAULT_VGG).exists():
+            return load_vgg(DEFAULT_VGG)
+        try:
+            return load_vgg("download")
+        except UserError:
+            return None
     if spec == "download":
         try:
             sd = torch.hub.load_state_dict_from_url(VGG_URL, map_location="cpu", progress=False)
@@ -339,7 +346,7 @@ def train(cfg: TrainConfig) -> dict:
 
     vgg = load_vgg(cfg.vgg)
     if vgg is None:
-        print("no VGG weights (--vgg none): training on L2 alone, without the perceptual loss")
+        print(f"no VGG weights (--vgg {cfg.vgg}): training on L2 alone, without the perceptual loss")
     else:
         vgg = vgg.to(device)
     if not (Path(cfg.data) / "config.json").exists() and cfg.make_data:
