@@ -151,6 +151,8 @@ class PlanConfig:
     "instead of --goals: make this many random stable structures (2-6 blocks), save them as OUT/random_goals, build them"
     figures: bool = False
     "write the paper's Figs. 6, 7 and 9 under results/ (goal sets from --figure-goals)"
+    diagnose: bool = False
+    "instead of building: on the true partial towers, score each goal block's true action against CEM's best (which part is to blame)"
     figure_goals: str = "../shared/goals"
     "folder holding the pyramid and air-cube sets, for --figures"
 
@@ -889,6 +891,79 @@ def build_set(set_dir: Path, goals: list[dict], method: str, cfg: PlanConfig, le
     return results, done
 
 
+def true_action(b: Block) -> np.ndarray:
+    """The action that drops ``b`` exactly at its pose (yaw read off its quaternion), (8,).
+
+    >>> true_action(Block("cube", [0.5, -0.2, -0.1], data.yaw_quat(0.3), [1, 0, 0])).round(2).tolist()
+    [0.0, 0.5, -0.2, -0.1, 0.3, 1.0, 0.0, 0.0]
+    """
+    w, x, y, z = b.quat
+    yaw = (2 * np.arctan2(z, w)) % np.pi  # a quarter-turn symmetric block: yaw mod pi is enough
+    return np.array([SHAPES.index(b.shape), *b.pos, 0.0 if b.shape == "horizontal_rectangle" else yaw, *b.rgb])
+
+
+def diagnose(cfg: PlanConfig) -> dict:
+    """Which part is to blame when a tower fails: perception, physics or sampling?
+
+    Each goal is rebuilt bottom-up from its *true* blocks.  At every step, with the true blocks
+    below already in place, we score (a) the true action (the next block dropped exactly at its
+    goal pose) with and without f_physics, and (b) CEM's best action.  Then:
+    - perception: without physics, the true action's o is not nearest to its own goal object;
+    - physics: it is without physics but not with it (f_physics moves a block that is at rest);
+    - sampling: CEM's best cost is above the true action's (the search missed a better action);
+    - model: CEM found a lower cost than the true action's, but that action builds the wrong
+      block (checked in MuJoCo with the metric of ``score_build`` on that block).
+    """
+    model = load_model(cfg.checkpoint, cfg.device)
+    torch.set_num_threads(cfg.threads)
+    with_phys, no_phys = (Learned(model, p, cfg.device, cfg.batch, cfg.fast_physics) for p in (True, False))
+    renderer, lo_hi, rows = ActionRenderer(cfg.fast_render), action_ranges(cfg), []
+    for set_dir in data.goal_sets(cfg.goals):
+        for j, goal in enumerate(data.load_goals(set_dir)[: cfg.limit or None]):
+            rng, blocks = np.random.default_rng([cfg.seed, j]), goal["blocks"]
+            img, masks = goal_views(goal, cfg)
+            O_goal = with_phys.percept(to_segments(img, masks)[None])[0]  # (N, D)
+            world = scene_world(len(blocks), False)
+            order = list(np.argsort([b.pos[2] for b in blocks], kind="stable"))  # bottom up
+            for t, k in enumerate(order):
+                placed, left = [blocks[i] for i in order[:t]], [i for i in order[t:]]
+                S_curr = torch.zeros(0, 3, data.IMG, data.IMG)
+                if placed:
+                    world.reset(placed)
+                    S_curr = to_segments(world.render(), world.masks())  # (n, 3, 64, 64)
+                O_curr = with_phys.percept(S_curr[None])[0]  # (n, D)
+
+                def cost(a, learned):  # Algorithm 1, lines 6-12, for actions a (M, 8)
+                    seg, mask = renderer(a)
+                    o_m = learned.percept(to_segments(seg, mask[:, None])[:, 0][:, None])  # (M, 1, D)
+                    o_bar = learned.physics_new(torch.cat([o_m, O_curr[None].expand(len(a), -1, -1)], 1))  # (M, D)
+                    d, g = torch.cdist(o_bar[None], O_goal[left][None])[0].min(1)
+                    return d.numpy(), np.array(left)[g.numpy()]
+
+                a_true = true_action(blocks[k])[None]
+                d_true, g_true = cost(a_true, with_phys)
+                _, g_true_np = cost(a_true, no_phys)
+                best = cem(lambda a: cost(a, with_phys)[0], ActionDist(*lo_hi, floor=cfg.shape_floor), rng,
+                           cfg.iters, cfg.samples, cfg.elite_frac)
+                built = drop(world, placed, action_block(best["x"]), cfg.settle_steps)[-1]
+                ok = any(b.shape == built.shape and block_error(b, built) < cfg.threshold for b in (blocks[i] for i in left))
+                rows.append(dict(set=set_dir.name, id=goal["id"], step=t, d_true=float(d_true[0]), d_best=best["cost"],
+                                 perception_ok=bool(g_true_np[0] == k), physics_ok=bool(g_true[0] == k), best_ok=bool(ok)))
+    renderer.close()
+    n = max(len(rows), 1)
+    blame = dict(
+        perception=sum(not r["perception_ok"] for r in rows) / n,
+        physics=sum(r["perception_ok"] and not r["physics_ok"] for r in rows) / n,
+        sampling=sum(r["d_best"] > r["d_true"] for r in rows) / n,
+        model=sum(r["d_best"] <= r["d_true"] and not r["best_ok"] for r in rows) / n,
+        best_action_ok=sum(r["best_ok"] for r in rows) / n)
+    out = Path(cfg.out or "runs/plan/diagnose")
+    data.write_json(out / "diagnose.json", dict(blame=blame, steps=rows, config=asdict(cfg)))
+    print(f"wrote {out / 'diagnose.json'}")
+    print(f"diagnose steps {len(rows)}  " + "  ".join(f"{k} {100 * v:.0f}%" for k, v in blame.items()))
+    return blame
+
+
 def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary_name: str = "summary.json") -> dict:
     """Build every goal under ``cfg.goals`` with one method.  Returns the summary."""
     check_config(cfg)
@@ -1176,6 +1251,8 @@ def main(argv=None):
     check_config(cfg)
     if cfg.figures:
         figures(cfg)
+    elif cfg.diagnose:
+        diagnose(cfg)
     elif cfg.table:
         table(cfg, cfg.table_out)
     else:

@@ -357,6 +357,18 @@ def test_learned_method_runs_end_to_end_on_one_goal():
     assert all(len(s["samples"]) == 32 for s in steps)
 
 
+def test_diagnose_scores_every_step_of_the_true_build(tmp_path):
+    ckpt = tmp_path / "m.pt"
+    train.export_weights(_tiny_model(), train.TrainConfig(D=16, percept_width=4, physics_hidden=32, render_width=4), ckpt)
+    cfg = plan.PlanConfig(checkpoint=str(ckpt), goals=str(GOALS / "bridge"), limit=1, iters=1, samples=8,
+                          out=str(tmp_path / "diag"))
+    blame = plan.diagnose(cfg)
+    steps = json.loads((tmp_path / "diag/diagnose.json").read_text())["steps"]
+    assert len(steps) == 5 and [s["step"] for s in steps] == [0, 1, 2, 3, 4]  # one per goal block, bottom up
+    assert steps[-1]["perception_ok"] and steps[-1]["physics_ok"]  # one goal object left: it is the nearest
+    assert all(0 <= v <= 1 for v in blame.values())
+
+
 # -- the oracle builds a one-block goal -------------------------------------------------------------
 def test_oracle_objects_builds_a_one_block_goal():
     goal = {"id": "one", "blocks": [Block("cube", [0.6, -0.25, -0.1], data.yaw_quat(0.3), [0.9, 0.3, 0.1])],
