@@ -367,6 +367,8 @@ def train(cfg: TrainConfig) -> dict:
                             f"use another --out, or delete {ckpt_path} to start afresh")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
+        for group in opt.param_groups:  # --lr of this command wins over the saved one (to anneal a run)
+            group["lr"] = cfg.lr
         step, history = ck["step"], ck["history"]
         rng = np.random.default_rng([cfg.seed, step])  # a resumed run draws new batches
         print(f"resuming {ckpt_path} at step {step}")
