@@ -101,12 +101,8 @@ def main_guard(main):
 def field_docs(cls) -> dict[str, str]:
     """The one-line docstring under each dataclass field, read from the source.
 
-    >>> @dataclass
-    ... class A:
-    ...     x: int = 1
-    ...     "the x"
-    >>> field_docs(A)  # doctest: +SKIP
-    {'x': 'the x'}
+    >>> field_docs(DataConfig)["n"]
+    'number of pairs'
     """
     try:
         body = ast.parse(inspect.getsource(cls)).body[0].body
@@ -831,7 +827,7 @@ def compare_goals(folder, figure: str, shadows: bool = True) -> tuple[float, flo
                 inter = (m & g["masks"]).sum((1, 2))
                 union = (m | g["masks"]).sum((1, 2))
                 s_iou.extend((inter / np.maximum(union, 1))[union > 0])
-            if len(rows) < 12 and g is goals[0] or (len(rows) < 12 and g is goals[1]):
+            if len(rows) < 12 and any(g is h for h in goals[:2]):  # the first two goals of each set
                 rows.append([g["image"] if g["image"] is not None else img * 0, img])
         world.close()
         n += len(goals)
