@@ -23,6 +23,15 @@ import torch
 from torch import nn
 
 
+def images(img) -> torch.Tensor:
+    """uint8 (..., H, W, 3) -> float (..., 3, H, W) in [0, 1]: the model's image layout.
+
+    >>> tuple(images(np.zeros((2, 64, 64, 3), np.uint8)).shape)
+    (2, 3, 64, 64)
+    """
+    return torch.as_tensor(np.asarray(img)).float().div_(255).movedim(-1, -3)
+
+
 def segments(img, masks) -> torch.Tensor:
     """S: the image masked to each object, as the model's float input.
 
@@ -32,10 +41,8 @@ def segments(img, masks) -> torch.Tensor:
     >>> S = segments(img, m); tuple(S.shape), float(S[0].sum()), float(S[1].sum())
     ((2, 3, 64, 64), 384.0, 0.0)
     """
-    img = torch.as_tensor(np.asarray(img)).float().div_(255)  # (..., H, W, 3)
     masks = torch.as_tensor(np.asarray(masks))
-    img = img.movedim(-1, -3).unsqueeze(-4)  # (..., 1, 3, H, W)
-    return img * masks.unsqueeze(-3)  # (..., N, 3, H, W)
+    return images(img).unsqueeze(-4) * masks.unsqueeze(-3)  # (..., 1, 3, H, W) * (..., N, 1, H, W)
 
 
 class Perception(nn.Module):

@@ -68,7 +68,8 @@ import numpy as np
 import torch
 
 import data
-from perceive import segments as to_segments  # the model's input form: image masked to each object
+from perceive import images, segments as to_segments  # the model's input forms
+import train
 import mujoco  # after data: data sets MUJOCO_GL
 from data import SHAPES, Block, UserError, World
 
@@ -484,7 +485,6 @@ def scene_world(n: int, shadows: bool, cache: dict = {}) -> World:
 # The model side: f_percept and f_physics as Algorithm 1 calls them
 # ----------------------------------------------------------------------------------------------
 def load_model(path: str, device: str = "cpu"):
-    import train  # torch model code; only the learned methods need it
     if not Path(path).exists():
         raise UserError(f"no checkpoint at {path}: pass --checkpoint (results/o2p2_pretrained.pt, "
                         f"or runs/tiny/ckpt.pt after `python train.py --tiny`), or use an oracle method")
@@ -584,11 +584,6 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
 # ----------------------------------------------------------------------------------------------
 # Methods: the functions algorithm1 is run with
 # ----------------------------------------------------------------------------------------------
-def pixels(img) -> torch.Tensor:
-    """uint8 (..., 64, 64, 3) -> float (..., 3, 64, 64) in [0, 1]."""
-    return torch.as_tensor(np.asarray(img)).float().div(255).movedim(-1, -3)
-
-
 class Episode:
     """The state of one build: the MuJoCo world, the blocks placed so far, and the functions
     ``algorithm1`` needs for a method."""
@@ -608,9 +603,9 @@ class Episode:
     def S_goal(self) -> torch.Tensor:
         img, masks = goal_views(self.goal, self.cfg)
         if self.method == "oracle-pixels":  # N copies of the whole goal image: one is used up per step
-            return pixels(img)[None].expand(len(masks), -1, -1, -1)  # (N, 3, 64, 64)
+            return images(img)[None].expand(len(masks), -1, -1, -1)  # (N, 3, 64, 64)
         if self.method == "oracle-objects":
-            return pixels(data.segments(img, masks))  # (N, 3, 64, 64)
+            return images(data.segments(img, masks))  # (N, 3, 64, 64)
         return to_segments(img, masks)  # (N, 3, 64, 64)
 
     # -- the functions of Algorithm 1 -----------------------------------------------------------------
@@ -643,7 +638,7 @@ class Episode:
                     if self.method == "oracle-objects":
                         img = data.segments(img, self.sim.masks()[-1:])[0]  # the new block's segment
                     out.append(img)
-                return pixels(np.stack(out))  # (M, 3, 64, 64)
+                return images(np.stack(out))  # (M, 3, 64, 64)
         with TIMERS("render", len(actions)):
             seg, mask = self.renderer(actions)
         return to_segments(seg, mask[:, None])[:, 0]  # (M, 3, 64, 64)
@@ -1099,18 +1094,13 @@ def heatmap(x: np.ndarray, z: np.ndarray, score: np.ndarray, x_range, z_range, b
     return img
 
 
-def to_uint8(x: torch.Tensor) -> np.ndarray:
-    """(3, H, W) float in [0, 1] -> (H, W, 3) uint8."""
-    return (x.clamp(0, 1).movedim(0, -1).cpu().numpy() * 255).round().astype(np.uint8)
-
-
 @torch.no_grad()
 def predicted_outcome(learned: Learned, seg: np.ndarray, mask: np.ndarray, S_curr: torch.Tensor, physics=True):
     """f_render(O_bar) of one sampled block dropped among the placed ones (Fig. 6c)."""
     S = torch.cat([to_segments(seg, mask[None]), S_curr])[None]  # (1, n+1, 3, 64, 64)
     O = learned.model.percept(S)
     O_bar = learned.model.physics(O, None) if physics else O
-    return to_uint8(learned.model.render(O_bar, None)[0][0])
+    return train.to_uint8(learned.model.render(O_bar, None)[0][0])
 
 
 def figure_heatmaps(cfg: PlanConfig, model, goal: dict, renderer: ActionRenderer, bins=(32, 28)) -> np.ndarray:

@@ -42,7 +42,7 @@ from torch import nn
 
 import data
 from data import UserError
-from perceive import Perception, segments
+from perceive import Perception, images, segments
 from physics import Physics
 from render import Renderer
 
@@ -248,9 +248,9 @@ class Pairs:
         self.n = len(self.I0)
 
     def batch(self, idx, device) -> dict:
-        img = lambda a: torch.from_numpy(a[idx]).to(device).permute(0, 3, 1, 2).float().div_(255)  # (B, 3, H, W)
         S0 = segments(self.I0[idx], self.M0[idx]).to(device)  # (B, N, 3, H, W)
-        return dict(S0=S0, valid=torch.from_numpy(self.valid[idx]).to(device), I0=img(self.I0), I1=img(self.I1))
+        return dict(S0=S0, valid=torch.from_numpy(self.valid[idx]).to(device),
+                    I0=images(self.I0[idx]).to(device), I1=images(self.I1[idx]).to(device))  # (B, 3, H, W)
 
 
 # ----------------------------------------------------------------------------------------------
