@@ -14,7 +14,7 @@ nearer, like a depth pass):
 Padded objects get H = +inf, i.e. weight 0: they are invisible.  There is no background model;
 every object image learns to carry the floor and sky around its block.  A_k passes through a
 sigmoid so images lie in [0, 1] (the paper does not say which output non-linearity it used).
-All B * N objects go through each decoder in one call.
+All valid objects of the batch go through each decoder in one call; padded slots are never decoded.
 
 Letters: B scenes, N objects (padded), D object size, H = W = 64 pixels.
 """
@@ -70,11 +70,14 @@ class Renderer(nn.Module):
 
     def forward(self, O: torch.Tensor, valid: torch.Tensor | None = None):
         B, N, D = O.shape
-        z = O.reshape(B * N, D, 1, 1)  # (B*N, D, 1, 1)
-        A = torch.sigmoid(self.image(z)).reshape(B, N, 3, 64, 64)  # A_k
-        H = self.heatmap(z).reshape(B, N, 1, 64, 64)  # H_k
-        return composite(A, H, valid), A, H
-
+        if valid is None:
+            valid = torch.ones(B, N, dtype=torch.bool, device=O.device)
+        z = O[valid].reshape(-1, D, 1, 1)  # (V, D, 1, 1): only the V real objects are decoded (~3.5 of 5 in training)
+        A_v = torch.sigmoid(self.image(z))  # (V, 3, 64, 64) = A_k
+        H_v = self.heatmap(z).to(A_v.dtype)  # (V, 1, 64, 64) = H_k
+        A = A_v.new_zeros(B, N, 3, 64, 64).index_put((valid,), A_v)  # (B, N, 3, 64, 64); padded: black ...
+        H = A_v.new_full((B, N, 1, 64, 64), float("inf")).index_put((valid,), H_v)  # ... and H = +inf, invisible
+        return composite(A, H), A, H
 
 if __name__ == "__main__":
     f = Renderer()

@@ -183,7 +183,7 @@ def test_each_module_gets_only_its_own_loss(tiny_data):
     model.zero_grad(set_to_none=True)
     out = model(b["S0"], b["valid"])
     train.image_losses(out["I0_hat"], b["I0"], None, 0.0)[0].backward()  # L_percept alone
-    assert all(p.grad is None for p in model.physics.parameters())
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.physics.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.percept.parameters())
 
 

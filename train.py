@@ -22,8 +22,33 @@ images."  Literally, with one optimiser over all parameters:
 
 so one backward pass of ``L_percept + L_physics`` gives each module exactly its own loss.
 
+L_VGG is normalised by the feature scale of the targets, so that ``vgg_weight`` means the same for
+any weights file (Caffe-scale features are ~255x torchvision's, so their squared error ~65,000x):
+
+    L_VGG(I_hat, I) = w_VGG * mean((phi(I_hat) - phi(I))^2) / sigma2,   sigma2 = mean(phi(I_ref)^2)
+
+with phi = VGG16 up to relu2_2 and sigma2 measured once, at the start of a run, on 64 training
+images (it is stored in the checkpoint).  It is taken on every pair of the batch, as in the paper.
+
+Optimisation (not in the paper, which gives only Adam at 1e-3; see the README's differences table):
+bf16 autocast where the hardware runs it fast (master weights, Adam state and losses stay fp32);
+a linear warmup to the paper's 1e-3, then cosine decay to ``lr_floor`` x 1e-3 over the run's
+``steps`` or ``minutes``, whichever ends first; gradient-norm clipping per module (f_percept,
+f_physics, f_render each clipped on its own, so one module's spike cannot shrink the others' steps).
+A held-out evaluation runs every ``eval_every`` steps; ``best.pt`` keeps the weights with the lowest
+held-out mse_I0 + mse_I1, and the export writes those.
+
 Held-out figures printed last: mse_I0 = L2(f_render(O), I0); mse_I1 = L2(f_render(O_bar), I1);
 mse_I1_nophysics = L2(f_render(O), I1) (O_bar = O); mse_I1_copyI0 = L2(I0, I1).
+
+Probes (diagnostics printed before the held-out line; s1_k is block k's segment of I1, cut with the
+dataset's M1 masks, and p_k = f_percept(s1_k) is "where perception puts block k after it settles"):
+    held_ratio  median over pairs of ||o_bar_0 - p_0|| / ||o_0 - p_0|| for the held block (object 0);
+                below 1 means f_physics moves it toward where it lands (identity physics gives 1)
+    match_held  share of held blocks whose o_bar_0 is nearer (L2) to p_0 than to any other p_j of its scene
+    match_all   the same over all blocks k: argmin_j ||o_bar_k - p_j|| == k
+    colour_err  mean over blocks of |mean RGB of I1_hat inside M1_k - mean RGB of I1 inside M1_k|, 0-255
+Blocks with an empty M1 (hidden in I1) take no part in any probe.
 
 Letters: B scenes in a batch, N = K = 5 objects (padded), D object size, H = W = 64.
 """
@@ -45,6 +70,7 @@ from perceive import Perception, images, segments
 from physics import Physics
 from render import Renderer
 
+# The workplace copy of ImageNet VGG16 (its file holds conv1_1..conv3_3; the loss reads only up to relu2_2)
 DEFAULT_VGG = str(Path(__file__).resolve().parent.parent / "shared/vgg/vgg16_imagenet_features_relu3_3.pth")
 VGG_URL = "https://download.pytorch.org/models/vgg16-397923af.pth"  # torchvision's published weights
 MODEL_FIELDS = ("D", "percept_width", "physics_hidden", "render_width")  # what a checkpoint must match
@@ -70,17 +96,25 @@ class TrainConfig:
     batch: int = 32
     "pairs per step"
     lr: float = 1e-3
-    "Adam learning rate (paper 1e-3)"
+    "peak Adam learning rate (paper 1e-3, constant)"
+    warmup: int = 200
+    "steps of linear warmup to --lr"
+    lr_floor: float = 0.05
+    "cosine decay ends at lr_floor x --lr"
+    clip: float = 1.0
+    "max gradient norm, per module (f_percept, f_physics, f_render); 0 = no clipping"
+    precision: str = "auto"
+    "bf16 (autocast; fp32 weights, Adam and losses), fp32, or auto (bf16 where the hardware has fast bf16)"
     steps: int = 20000
     "training steps (stops earlier at --minutes)"
     minutes: float = 0.0
-    "wall-clock budget; 0 = none.  The run saves and evaluates when it is used up"
+    "training-time budget of the whole run, resumes included; 0 = none.  It also sets the lr schedule"
     vgg: str = "auto"
     "VGG16 weights file (torchvision layout), 'download' (torch.hub), 'none' (L2 only) or 'auto' (../shared/vgg, else download, else none)"
-    vgg_weight: float = 2e-7
-    "weight of L_VGG beside L2 (paper: 1; these Caffe-scale features are ~255x torchvision's, see README)"
-    vgg_batch: int = 8
-    "pairs per step that L_VGG is computed on (paper: all; VGG costs ~3x the model on 2 cores)"
+    vgg_weight: float = 0.1
+    "weight w_VGG of the normalised L_VGG beside L2 (see the docstring; paper: 1 on raw features)"
+    vgg_batch: int = 0
+    "pairs per step that L_VGG is computed on; 0 = all (the paper's form)"
     seed: int = 0
     "seeds python, numpy, torch and the tiny dataset"
     device: str = "cpu"
@@ -89,19 +123,29 @@ class TrainConfig:
     "torch CPU threads (one per core; more threads contend)"
     save_every: float = 120.0
     "seconds between checkpoints"
+    eval_every: int = 500
+    "steps between held-out evaluations (logged to metrics.jsonl; best.pt keeps the best)"
+    init: str = ""
+    "start from these exported weights (e.g. results/o2p2_pretrained.pt) with a new optimiser"
+    probe: str = ""
+    "instead of training: print the probe and heldout lines of this checkpoint on --data's held-out pairs"
     export: str = ""
     "also write float16 weights here at the end (what plan.py loads)"
     make_data: bool = False
     "generate --data (tiny preset) when it is missing"
     bench: int = 0
-    "instead of training: time this many steps with and without the VGG loss, print pairs/s"
+    "instead of training: time this many steps of the fp32 path and of the fast path, and the bf16 matmul rate"
+    compile: bool = False
+    "torch.compile the model (see the README for what it gave here)"
 
 
 PRESETS = {
-    "tiny": dict(data="data/tiny", out="runs/tiny", heldout=64, D=64, percept_width=8, physics_hidden=128, vgg_batch=4,
-                 render_width=8, batch=16, steps=1500, minutes=4.0, make_data=True),
+    "tiny": dict(data="data/tiny", out="runs/tiny", heldout=64, D=64, percept_width=8, physics_hidden=128,
+                 render_width=8, batch=16, steps=6000, minutes=4.0, make_data=True, warmup=100, eval_every=500),
+    "medium": dict(data="data/train", out="runs/medium", heldout=500, D=128, percept_width=16, physics_hidden=256,
+                   render_width=16, steps=200000, minutes=90.0, export="results/o2p2_medium.pt"),
     "paper": dict(data="data/train", out="runs/paper", heldout=500, steps=200000, minutes=90.0,
-                  export="results/o2p2_pretrained.pt"),
+                  export="results/o2p2_paper.pt"),
 }
 
 
@@ -124,11 +168,11 @@ class O2P2(nn.Module):
         self.render = Renderer(cfg.D, cfg.render_width)
 
     def forward(self, S0: torch.Tensor, valid: torch.Tensor) -> dict:
+        B = len(S0)
         O = self.percept(S0)  # (B, N, D) = f_percept(S0)
         O_bar = self.physics(O.detach(), valid)  # (B, N, D) = f_physics(O); no L_physics gradient into f_percept
-        I0_hat, A0, H0 = self.render(O, valid)  # f_render(O)
-        I1_hat, A1, H1 = self.render(O_bar, valid)  # f_render(O_bar)
-        return dict(O=O, O_bar=O_bar, I0_hat=I0_hat, I1_hat=I1_hat, A0=A0, H0=H0, A1=A1, H1=H1)
+        I_hat, A, H = self.render(torch.cat([O, O_bar]), torch.cat([valid, valid]))  # f_render(O), f_render(O_bar): one call
+        return dict(O=O, O_bar=O_bar, I0_hat=I_hat[:B], I1_hat=I_hat[B:], A0=A[:B], H0=H[:B], A1=A[B:], H1=H[B:])
 
 
 def model_config(cfg: TrainConfig) -> dict:
@@ -143,6 +187,13 @@ def load_model(path, device: str = "cpu") -> O2P2:
                         f"(runs/tiny/ckpt.pt) or use results/o2p2_pretrained.pt")
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise UserError(f"{path} is not a torch checkpoint ({type(e).__name__}): train one with `python train.py --tiny`")
+    lacking = sorted(set(ck.get("model_config", {})) - set(MODEL_FIELDS)) if isinstance(ck, dict) else []
+    if lacking:
+        raise UserError(f"{path} was trained with model flags this code lacks ({', '.join(lacking)}): "
+                        f"load it with the version of train.py that wrote it, or retrain")
+    try:
         cfg = TrainConfig(**ck["model_config"])
         model = O2P2(cfg)
         model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
@@ -222,17 +273,65 @@ def load_vgg(spec: str) -> VGGFeatures | None:
     return VGGFeatures(sd)
 
 
-def image_losses(I_hat, I, vgg: VGGFeatures | None, vgg_weight: float, vgg_batch: int = 0):
+def vgg_scale(vgg: VGGFeatures | None, I_ref: torch.Tensor) -> float:
+    """sigma2 = mean(phi(I_ref)^2), the targets' mean squared feature (1.0 without VGG)."""
+    if vgg is None:
+        return 1.0
+    with torch.no_grad():
+        return float((vgg(I_ref).float() ** 2).mean())
+
+
+def image_losses(I_hat, I, vgg: VGGFeatures | None, vgg_weight: float, sigma2: float = 1.0, vgg_batch: int = 0):
     """L2(I_hat, I) and L_VGG(I_hat, I) (0 without weights); images (B, 3, H, W) in [0, 1].
-    L_VGG is taken on the first ``vgg_batch`` images only (0 = all): an unbiased estimate of the
-    batch mean, since batches are drawn at random."""
-    l2 = ((I_hat - I) ** 2).mean()
+
+    L_VGG = w_VGG * mean((phi(I_hat) - phi(I))^2) / sigma2, on the first ``vgg_batch`` images (0 = all).
+    Both are computed in fp32 whatever the autocast precision of the features.
+
+    >>> I = torch.zeros(2, 3, 4, 4); [float(x) for x in image_losses(I + 0.5, I, None, 1.0)]
+    [0.25, 0.0]
+    """
+    l2 = ((I_hat.float() - I.float()) ** 2).mean()
     if vgg is None:
         return l2, torch.zeros((), device=I.device)
     n = vgg_batch or len(I)
     with torch.no_grad():
-        f_true = vgg(I[:n])  # targets need no graph
-    return l2, vgg_weight * ((vgg(I_hat[:n]) - f_true) ** 2).mean()
+        f_true = vgg(I[:n]).float()  # targets need no graph
+    return l2, vgg_weight * ((vgg(I_hat[:n]).float() - f_true) ** 2).mean() / sigma2
+
+
+# ----------------------------------------------------------------------------------------------
+# Precision: bf16 autocast where the hardware runs it fast
+# ----------------------------------------------------------------------------------------------
+def fast_bf16(device: torch.device) -> tuple[bool, str]:
+    """(does this device run bf16 fast?, why).  CPU: AMX or AVX-512 bf16 units; CUDA: Ampere or later."""
+    if device.type == "cuda":
+        ok = torch.cuda.is_bf16_supported()
+        return ok, f"CUDA {torch.cuda.get_device_name(device)} {'supports' if ok else 'lacks'} bf16"
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split("flags", 2)[1].split("\n")[0].split()
+    except (OSError, IndexError):
+        flags = []
+    units = [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
+    return bool(units), f"CPU has {' and '.join(units)}" if units else "CPU lacks AMX/AVX-512 bf16 units"
+
+
+def choose_precision(asked: str, device: torch.device) -> str:
+    """'bf16' or 'fp32' for ``--precision asked``, printing one line that says which and why."""
+    if asked not in ("auto", "bf16", "fp32"):
+        raise UserError(f"--precision must be auto, bf16 or fp32, not {asked!r}")
+    ok, why = fast_bf16(device)
+    if asked == "fp32" or (asked == "auto" and not ok):
+        print(f"precision fp32 ({why})")
+        return "fp32"
+    if not ok:  # asked for bf16 where it would be slow or unsupported: fall back, and say so
+        print(f"precision fp32: --precision bf16 asked for, but the {why}; falling back to fp32")
+        return "fp32"
+    print(f"precision bf16 autocast ({why}); weights, Adam state and losses stay fp32")
+    return "bf16"
+
+
+def autocast(device, precision: str):
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -243,13 +342,22 @@ class Pairs:
 
     def __init__(self, folder: str):
         d = data.load_dataset(folder)
+        self.folder = folder
         self.I0, self.I1, self.M0, self.valid = d["I0"], d["I1"], d["M0"], d["valid"]
+        self.M1 = d.get("M1")  # the masks of I1: the probes need them
         self.n = len(self.I0)
 
-    def batch(self, idx, device) -> dict:
-        S0 = segments(self.I0[idx], self.M0[idx]).to(device)  # (B, N, 3, H, W)
-        return dict(S0=S0, valid=torch.from_numpy(self.valid[idx]).to(device),
-                    I0=images(self.I0[idx]).to(device), I1=images(self.I1[idx]).to(device))  # (B, 3, H, W)
+    def batch(self, idx, device, with_S1: bool = False) -> dict:
+        b = dict(S0=segments(self.I0[idx], self.M0[idx]).to(device),  # (B, N, 3, H, W)
+                 valid=torch.from_numpy(self.valid[idx]).to(device),  # (B, N)
+                 I0=images(self.I0[idx]).to(device), I1=images(self.I1[idx]).to(device))  # (B, 3, H, W)
+        if with_S1:
+            if self.M1 is None:
+                raise UserError(f"{self.folder} has no M1 masks (the masks of I1), which the probes need: "
+                                f"regenerate it with `python data.py --out {self.folder}`")
+            b["S1"] = segments(self.I1[idx], self.M1[idx]).to(device)  # (B, N, 3, H, W)
+            b["M1"] = torch.from_numpy(self.M1[idx]).to(device)  # (B, N, H, W)
+        return b
 
 
 # ----------------------------------------------------------------------------------------------
@@ -280,19 +388,25 @@ def prediction_grid(model: O2P2, b: dict, n: int = 6) -> np.ndarray:
     return data.image_grid(rows)
 
 
-def line_plot(series: dict[str, list[float]], w: int = 480, h: int = 240, log: bool = True) -> np.ndarray:
-    """A minimal line plot (numpy only): each series a coloured polyline on a white canvas,
-    log-scaled y.  No axes text; the caption goes in the README."""
+def line_plot(series: dict[str, tuple[list, list]], w: int = 480, h: int = 240, log: bool = True) -> np.ndarray:
+    """A minimal line plot (numpy only): each series (xs, ys) a coloured polyline on a white
+    canvas, x shared across series, log-scaled y.  No axes text; the caption goes in the README.
+
+    >>> line_plot({"a": ([0, 1, 2], [1.0, 0.5, 0.1])}, w=8, h=4).shape
+    (4, 8, 3)
+    """
     img = np.full((h, w, 3), 255, np.uint8)
-    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189)]
-    vals = [np.log10(np.maximum(v, 1e-8)) if log else np.asarray(v) for v in series.values() if len(v)]
-    if not vals:
+    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14)]
+    series = [(np.asarray(x, float), np.log10(np.maximum(y, 1e-8)) if log else np.asarray(y, float))
+              for x, y in series.values() if len(y)]
+    if not series:
         return img
-    lo, hi = min(v.min() for v in vals), max(v.max() for v in vals)
+    x_lo, x_hi = min(x.min() for x, _ in series), max(x.max() for x, _ in series)
+    lo, hi = min(v.min() for _, v in series), max(v.max() for _, v in series)
     for y in np.linspace(0, h - 1, 5).astype(int):
         img[y, :] = 230
-    for v, c in zip(vals, colours):
-        xs = np.linspace(0, w - 1, len(v))
+    for (x, v), c in zip(series, colours):
+        xs = (x - x_lo) / max(x_hi - x_lo, 1e-9) * (w - 1)
         ys = (h - 1) - (v - lo) / max(hi - lo, 1e-9) * (h - 1)
         for x0, y0, x1, y1 in zip(xs[:-1], ys[:-1], xs[1:], ys[1:]):
             for t in np.linspace(0, 1, int(max(abs(x1 - x0), abs(y1 - y0))) + 2):
@@ -304,25 +418,102 @@ def line_plot(series: dict[str, list[float]], w: int = 480, h: int = 240, log: b
 # Training
 # ----------------------------------------------------------------------------------------------
 @torch.no_grad()
-def evaluate(model: O2P2, pairs: Pairs, idx: np.ndarray, device, batch: int = 64) -> dict:
-    """The held-out figures: mse_I0, mse_I1, mse_I1_nophysics, mse_I1_copyI0 (pixel MSE in [0, 1])."""
+def evaluate(model: O2P2, pairs: Pairs, idx: np.ndarray, device, precision: str = "fp32", batch: int = 64) -> dict:
+    """The held-out figures (pixel MSE in [0, 1]) and, where the dataset has M1, the probes.
+
+    mse_I0 = L2(f_render(O), I0), mse_I1 = L2(f_render(O_bar), I1), mse_I1_nophysics = L2(f_render(O), I1),
+    mse_I1_copyI0 = L2(I0, I1); the probes are defined in the module docstring."""
+    was_training = model.training
     model.eval()
     sums = dict(mse_I0=0.0, mse_I1=0.0, mse_I1_nophysics=0.0, mse_I1_copyI0=0.0)
+    ratios, hit_held, hit_all, colour = [], [], [], []
     for i in range(0, len(idx), batch):
-        b = pairs.batch(idx[i:i + batch], device)
-        out = model(b["S0"], b["valid"])
-        n = len(b["S0"])
-        sums["mse_I0"] += ((out["I0_hat"] - b["I0"]) ** 2).mean().item() * n
-        sums["mse_I1"] += ((out["I1_hat"] - b["I1"]) ** 2).mean().item() * n
-        sums["mse_I1_nophysics"] += ((out["I0_hat"] - b["I1"]) ** 2).mean().item() * n
+        b = pairs.batch(idx[i:i + batch], device, with_S1=pairs.M1 is not None)
+        with autocast(device, precision):
+            out = model(b["S0"], b["valid"])
+            P = model.percept(b["S1"]).float() if "S1" in b else None  # (B, N, D): p_k = f_percept(s1_k)
+        I0_hat, I1_hat, n = out["I0_hat"].float(), out["I1_hat"].float(), len(b["S0"])
+        sums["mse_I0"] += ((I0_hat - b["I0"]) ** 2).mean().item() * n
+        sums["mse_I1"] += ((I1_hat - b["I1"]) ** 2).mean().item() * n
+        sums["mse_I1_nophysics"] += ((I0_hat - b["I1"]) ** 2).mean().item() * n
         sums["mse_I1_copyI0"] += ((b["I0"] - b["I1"]) ** 2).mean().item() * n
-    model.train()
-    return {k: v / len(idx) for k, v in sums.items()}
+        if P is None:
+            continue
+        O, O_bar, M1 = out["O"].float(), out["O_bar"].float(), b["M1"].float()  # (B, N, D), (B, N, D), (B, N, H, W)
+        area = M1.sum((-1, -2))  # (B, N) visible pixels of each block in I1
+        seen = b["valid"] & (area > 0)  # (B, N): blocks that take part
+        r = (O_bar[:, 0] - P[:, 0]).norm(dim=-1) / (O[:, 0] - P[:, 0]).norm(dim=-1)  # ||o_bar_0 - p_0|| / ||o_0 - p_0||
+        ratios.append(r[seen[:, 0]])
+        dist = torch.cdist(O_bar, P).masked_fill(~seen[:, None, :], float("inf"))  # (B, N, N): ||o_bar_k - p_j||
+        hit = dist.argmin(-1) == torch.arange(O.shape[1], device=O.device)  # (B, N): nearest p_j is its own
+        hit_held.append(hit[:, 0][seen[:, 0]].float())
+        hit_all.append(hit[seen].float())
+        mean_rgb = lambda I: torch.einsum("bchw,bnhw->bnc", I, M1) / area.clamp(min=1)[..., None]  # (B, N, 3)
+        colour.append(((mean_rgb(I1_hat) - mean_rgb(b["I1"])).abs().mean(-1) * 255)[seen])
+    model.train(was_training)
+    metrics = {k: v / len(idx) for k, v in sums.items()}
+    if ratios:
+        metrics["probe"] = dict(held_ratio=torch.cat(ratios).median().item(), match_held=torch.cat(hit_held).mean().item(),
+                                match_all=torch.cat(hit_all).mean().item(), colour_err=torch.cat(colour).mean().item())
+    return metrics
 
 
-def save_checkpoint(path: Path, model, opt, step: int, cfg: TrainConfig, history: list) -> None:
-    state = dict(model=model.state_dict(), opt=opt.state_dict(), step=step, model_config=model_config(cfg),
-                 config=asdict(cfg), history=history)
+def report(metrics: dict) -> str:
+    """The probe line (when there are probes) and the heldout line, which stays last."""
+    lines = []
+    if "probe" in metrics:
+        lines.append("probe " + "  ".join(f"{k} {v:.3f}" for k, v in metrics["probe"].items()))
+    lines.append("heldout " + "  ".join(f"{k} {v:.5f}" for k, v in metrics.items() if k != "probe"))
+    return "\n".join(lines)
+
+
+def lr_at(cfg: TrainConfig, step: int, seconds: float) -> float:
+    """Linear warmup to cfg.lr, then cosine decay to lr_floor * cfg.lr.  The run's progress is
+    step / steps or seconds / minutes, whichever is further along.
+
+    >>> cfg = TrainConfig(lr=1.0, warmup=10, steps=110, lr_floor=0.0)
+    >>> [round(lr_at(cfg, s, 0), 3) for s in (0, 5, 10, 60, 110)]
+    [0.1, 0.6, 1.0, 0.5, 0.0]
+    """
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    p = (step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1)
+    if cfg.minutes > 0:
+        p = max(p, seconds / (cfg.minutes * 60))
+    p = min(p, 1.0)
+    return cfg.lr * (cfg.lr_floor + (1 - cfg.lr_floor) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def clip_per_module(model: O2P2, max_norm: float) -> dict:
+    """Clip each module's gradient norm on its own; returns the norms before clipping."""
+    norms = {}
+    for name in ("percept", "physics", "render"):
+        params = list(getattr(model, name).parameters())
+        norms[f"g_{name}"] = (torch.nn.utils.clip_grad_norm_(params, max_norm) if max_norm > 0 else
+                              torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params if p.grad is not None])))
+    return {k: float(v) for k, v in norms.items()}
+
+
+def train_step(model: O2P2, opt, b: dict, vgg, sigma2: float, cfg: TrainConfig, device, precision: str) -> dict:
+    """One step of Sec. 2.4: forward under autocast, fp32 losses, one backward, per-module clipping, Adam."""
+    with autocast(device, precision):
+        res = model(b["S0"], b["valid"])
+        l2_0, vgg_0 = image_losses(res["I0_hat"], b["I0"], vgg, cfg.vgg_weight, sigma2, cfg.vgg_batch)
+        l2_1, vgg_1 = image_losses(res["I1_hat"], b["I1"], vgg, cfg.vgg_weight, sigma2, cfg.vgg_batch)
+    L_percept = l2_0 + vgg_0  # L2(I0_hat, I0) + L_VGG(I0_hat, I0)
+    L_physics = l2_1 + vgg_1  # L2(I1_hat, I1) + L_VGG(I1_hat, I1)
+    loss = L_percept + L_physics  # = L_render; the detach in O2P2.forward routes each part to its module
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    norms = clip_per_module(model, cfg.clip)
+    opt.step()
+    return dict(L_percept=L_percept.item(), L_physics=L_physics.item(), l2_I0=l2_0.item(), l2_I1=l2_1.item(), **norms)
+
+
+def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, **state) -> None:
+    """Atomic: model, optimiser, config and ``state`` (step, seconds, history, sigma2, best ...)."""
+    state = dict(model=model.state_dict(), opt=opt.state_dict() if opt is not None else None,
+                 model_config=model_config(cfg), config=asdict(cfg), **state)
     data.atomic_write(path, lambda p: torch.save(state, p))
 
 
@@ -332,16 +523,35 @@ def export_weights(model: O2P2, cfg: TrainConfig, path) -> None:
     data.atomic_write(path, lambda p: torch.save(state, p))
 
 
-def train(cfg: TrainConfig) -> dict:
-    if cfg.steps <= 0 or cfg.batch <= 0 or cfg.heldout <= 0 or cfg.lr <= 0:
-        raise UserError("--steps, --batch, --heldout and --lr must be positive")
+def init_from(model: O2P2, cfg: TrainConfig, path: str) -> None:
+    """--init: copy exported (or checkpoint) weights into ``model``; the sizes must match."""
+    if not Path(path).exists():
+        raise UserError(f"--init {path}: no such file; pass exported weights such as results/o2p2_medium.pt")
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ck, dict) or "model_config" not in ck:
+        raise UserError(f"--init {path} holds no O2P2 weights (no model_config)")
+    if ck["model_config"] != model_config(cfg):
+        flags = " ".join(f"--{k} {v}" for k, v in ck["model_config"].items())
+        raise UserError(f"--init {path} has model config {ck['model_config']}, this run has {model_config(cfg)}: "
+                        f"pass the same sizes ({flags}) or other weights")
+    model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
+
+
+def setup(cfg: TrainConfig) -> tuple[torch.device, str]:
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise UserError("--device cuda asked for, but torch sees no CUDA GPU; use --device cpu")
     torch.set_num_threads(cfg.threads)
+    return device, choose_precision(cfg.precision, device)
+
+
+def train(cfg: TrainConfig) -> dict:
+    if cfg.steps <= 0 or cfg.batch <= 0 or cfg.heldout <= 0 or cfg.lr <= 0 or cfg.eval_every <= 0:
+        raise UserError("--steps, --batch, --heldout, --lr and --eval-every must be positive")
+    device, precision = setup(cfg)
     rng = data.seed_everything(cfg.seed)
     out = Path(cfg.out)
-    ckpt_path = out / "ckpt.pt"
+    ckpt_path, best_path = out / "ckpt.pt", out / "best.pt"
 
     vgg = load_vgg(cfg.vgg)
     if vgg is None:
@@ -358,7 +568,7 @@ def train(cfg: TrainConfig) -> dict:
 
     model = O2P2(cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    step, history = 0, []
+    st = dict(step=0, seconds=0.0, history=[], evals=[], best=math.inf, best_step=0)
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)
         if ck["model_config"] != model_config(cfg):
@@ -366,93 +576,154 @@ def train(cfg: TrainConfig) -> dict:
                             f"use another --out, or delete {ckpt_path} to start afresh")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
-        for group in opt.param_groups:  # --lr of this command wins over the saved one (to anneal a run)
-            group["lr"] = cfg.lr
-        step, history = ck["step"], ck["history"]
-        rng = np.random.default_rng([cfg.seed, step])  # a resumed run draws new batches
-        print(f"resuming {ckpt_path} at step {step}")
+        st = {k: ck.get(k, v) for k, v in st.items()}
+        st["sigma2"] = ck["sigma2"]
+        rng = np.random.default_rng([cfg.seed, st["step"]])  # a resumed run draws new batches
+        print(f"resuming {ckpt_path} at step {st['step']} ({data.fmt_time(st['seconds'])} trained)"
+              + (f"; --init {cfg.init} was used at its start" if cfg.init else ""))
+    else:
+        if cfg.init:
+            init_from(model, cfg, cfg.init)
+            print(f"initialised from {cfg.init}, with a new optimiser")
+        st["sigma2"] = vgg_scale(vgg, images(pairs.I1[train_idx[:64]]).to(device))  # sigma2 = mean(phi(I_ref)^2)
+    if cfg.compile:
+        model = torch.compile(model)
     data.write_json(out / "config.json", asdict(cfg))
     n_params = sum(p.numel() for p in model.parameters())
-    print(f"training on {len(train_idx)} pairs ({len(held_idx)} held out), {n_params:,} parameters, "
-          f"device {device}, VGG {'relu2_2' if vgg is not None else 'off'}")
+    print(f"training on {len(train_idx)} pairs ({len(held_idx)} held out), {n_params:,} parameters, device {device}, "
+          f"VGG " + (f"relu2_2, sigma2 {st['sigma2']:.4g}" if vgg is not None else "off"))
 
     budget = cfg.minutes * 60 if cfg.minutes > 0 else math.inf
-    prog = data.Progress(cfg.steps, start=step, unit="steps", every=5.0, budget_s=budget)
-    t_start, t_saved, t_vgg, n_img = time.time(), time.time(), 0.0, 0
-    avg = {}
+    prog = data.Progress(cfg.steps, start=st["step"], unit="steps", every=5.0, budget_s=budget - st["seconds"])
+    t_saved, avg, n_img = time.time(), {}, 0
+    t_session = time.time()
+
+    def checkpoint():
+        save_checkpoint(ckpt_path, model, opt, cfg, **st)
+
+    def held_out_eval():
+        m = evaluate(model, pairs, held_idx, device, precision)
+        st["evals"].append(dict(step=st["step"], seconds=round(st["seconds"], 1), **m))
+        log.write(json.dumps(dict(eval=st["evals"][-1])) + "\n")
+        print(f"eval step {st['step']}  " + report(m).replace("\n", "  |  "))
+        loss = m["mse_I0"] + m["mse_I1"]
+        if loss < st["best"]:
+            st["best"], st["best_step"] = loss, st["step"]
+            save_checkpoint(best_path, model, None, cfg, step=st["step"], metrics=m, sigma2=st["sigma2"])
+        return m
+
     with open(out / "metrics.jsonl", "a") as log:
-        while step < cfg.steps and time.time() - t_start < budget:
+        while st["step"] < cfg.steps and st["seconds"] < budget:
+            t0 = time.time()
+            lr = lr_at(cfg, st["step"], st["seconds"])
+            for group in opt.param_groups:
+                group["lr"] = lr
             b = pairs.batch(rng.choice(train_idx, cfg.batch), device)
-            res = model(b["S0"], b["valid"])
-            tv = time.time()
-            l2_0, vgg_0 = image_losses(res["I0_hat"], b["I0"], vgg, cfg.vgg_weight, cfg.vgg_batch)
-            l2_1, vgg_1 = image_losses(res["I1_hat"], b["I1"], vgg, cfg.vgg_weight, cfg.vgg_batch)
-            t_vgg += (time.time() - tv) if vgg is not None else 0.0
-            L_percept = l2_0 + vgg_0  # L2(I0_hat, I0) + L_VGG(I0_hat, I0)
-            L_physics = l2_1 + vgg_1  # L2(I1_hat, I1) + L_VGG(I1_hat, I1)
-            loss = L_percept + L_physics  # = L_render; the detach in O2P2.forward routes each part
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
+            res = train_step(model, opt, b, vgg, st["sigma2"], cfg, device, precision)
+            if not math.isfinite(res["L_percept"] + res["L_physics"]):
+                checkpoint()
+                raise UserError(f"the loss became {res['L_percept'] + res['L_physics']} at step {st['step']}: "
+                                f"try a lower --lr or --clip; {best_path} holds the best weights so far")
+            st["step"] += 1
             n_img += cfg.batch
-            for k, v in dict(L_percept=L_percept, L_physics=L_physics, l2_I0=l2_0, l2_I1=l2_1).items():
-                avg[k] = 0.98 * avg.get(k, v.item()) + 0.02 * v.item()
-            if step % 25 == 0:
-                history.append(dict(step=step, **{k: round(v, 6) for k, v in avg.items()}))
-                log.write(json.dumps(history[-1]) + "\n")
+            for k, v in res.items():
+                avg[k] = 0.98 * avg.get(k, v) + 0.02 * v
+            if st["step"] % 25 == 0:
+                st["history"].append(dict(step=st["step"], lr=lr, **{k: round(v, 6) for k, v in avg.items()}))
+                log.write(json.dumps(st["history"][-1]) + "\n")
                 log.flush()
-            prog.update(step, **avg)
+            st["seconds"] += time.time() - t0
+            if st["step"] % cfg.eval_every == 0:
+                held_out_eval()
+            prog.update(st["step"], **{k: avg[k] for k in ("L_percept", "L_physics", "l2_I0", "l2_I1")})
             if time.time() - t_saved > cfg.save_every:
-                save_checkpoint(ckpt_path, model, opt, step, cfg, history)
+                checkpoint()
                 t_saved = time.time()
-    dt = time.time() - t_start
-    save_checkpoint(ckpt_path, model, opt, step, cfg, history)
-    speed = dict(images_per_s=n_img / max(dt, 1e-9), vgg_share=t_vgg / max(dt, 1e-9), seconds=dt, steps=step)
-    print(f"trained to step {step} in {data.fmt_time(dt)}: {speed['images_per_s']:.1f} pairs/s, "
-          f"VGG loss {100 * speed['vgg_share']:.0f}% of the time (forward only; its backward is in the rest)")
-    metrics = evaluate(model, pairs, held_idx, device)
-    data.write_json(out / "metrics.json", dict(heldout=metrics, speed=speed, step=step))
+        dt = time.time() - t_session
+        final = held_out_eval() if not st["evals"] or st["evals"][-1]["step"] != st["step"] else st["evals"][-1]
+    checkpoint()
+    speed = dict(images_per_s=n_img / max(dt, 1e-9), seconds_total=st["seconds"], steps=st["step"], precision=precision)
+    print(f"trained to step {st['step']} in {data.fmt_time(st['seconds'])} ({precision}): "
+          f"{speed['images_per_s']:.1f} pairs/s this session")
+    best = torch.load(best_path, map_location=device, weights_only=True)
+    model.load_state_dict(best["model"])
+    metrics = {k: v for k, v in final.items() if k not in ("step", "seconds")}
+    data.write_json(out / "metrics.json", dict(heldout=metrics, best=best["metrics"], best_step=best["step"],
+                                               speed=speed, step=st["step"], evals=st["evals"]))
     data.write_png(out / "grid.png", prediction_grid(model, pairs.batch(held_idx[:6], device)))
-    data.write_png(out / "loss.png", line_plot({k: [h[k] for h in history] for k in ("L_percept", "L_physics")}))
+    data.write_png(out / "loss.png", loss_figure(st["history"], st["evals"]))
     if cfg.export:
         export_weights(model, cfg, cfg.export)
-        print(f"exported float16 weights to {cfg.export}")
-    print(f"wrote {out}/ckpt.pt, config.json, metrics.json, grid.png, loss.png")
-    print("heldout " + "  ".join(f"{k} {v:.5f}" for k, v in metrics.items()))
+        print(f"exported the best weights (step {best['step']}) as float16 to {cfg.export}")
+    print(f"wrote {out}/ckpt.pt, best.pt (step {best['step']}), config.json, metrics.json, grid.png, loss.png")
+    print(report(metrics))
+    return metrics
+
+
+def loss_figure(history: list, evals: list) -> np.ndarray:
+    """Training L_percept (blue) and L_physics (red), held-out mse_I0 (green) and mse_I1 (purple)."""
+    xs = [h["step"] for h in history]
+    ex = [e["step"] for e in evals]
+    return line_plot({"L_percept": (xs, [h["L_percept"] for h in history]),
+                      "L_physics": (xs, [h["L_physics"] for h in history]),
+                      "mse_I0": (ex, [e["mse_I0"] for e in evals]), "mse_I1": (ex, [e["mse_I1"] for e in evals])})
+
+
+def probe(cfg: TrainConfig) -> dict:
+    """--probe CKPT: the probe and heldout lines of any checkpoint on --data's last --heldout pairs."""
+    device, precision = setup(cfg)
+    model = load_model(cfg.probe, cfg.device)
+    pairs = Pairs(cfg.data)
+    if pairs.M1 is None:
+        pairs.batch([0], device, with_S1=True)  # raises the error that names the fix
+    held = np.arange(max(pairs.n - cfg.heldout, 0), pairs.n)
+    metrics = evaluate(model, pairs, held, device, precision)
+    print(f"{cfg.probe} on the last {len(held)} pairs of {cfg.data}")
+    print(report(metrics))
     return metrics
 
 
 def bench(cfg: TrainConfig) -> None:
-    """Training speed at this config on random inputs: pairs/s with and without L_VGG."""
-    torch.set_num_threads(cfg.threads)
-    device = torch.device(cfg.device)
-    model, vgg = O2P2(cfg).to(device), load_vgg(cfg.vgg)
+    """Training speed on random inputs (4 of 5 objects valid), with L_VGG as training uses it:
+    the fp32 path against the fast path (bf16 where fast), then the bf16 matmul rate."""
+    device, precision = setup(cfg)
+    vgg = load_vgg(cfg.vgg)
     vgg = vgg.to(device) if vgg is not None else None
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     B = cfg.batch
-    S0, valid = torch.rand(B, data.K, 3, 64, 64, device=device), torch.ones(B, data.K, dtype=torch.bool, device=device)
-    I0, I1 = torch.rand(B, 3, 64, 64, device=device), torch.rand(B, 3, 64, 64, device=device)
+    valid = torch.ones(B, data.K, dtype=torch.bool, device=device)
+    valid[:, -1] = False
+    b = dict(S0=torch.rand(B, data.K, 3, 64, 64, device=device), valid=valid,
+             I0=torch.rand(B, 3, 64, 64, device=device), I1=torch.rand(B, 3, 64, 64, device=device))
     times = {}
-    for name, v in [("without VGG", None), ("with VGG", vgg)] if vgg is not None else [("without VGG", None)]:
+    for name, prec in [("fp32", "fp32"), ("fast", precision)]:
+        torch.manual_seed(cfg.seed)
+        model = O2P2(cfg).to(device)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         for i in range(cfg.bench + 2):  # two warm-up steps
             if i == 2:
                 t0 = time.time()
-            out = model(S0, valid)
-            loss = sum(sum(image_losses(out[k], I, v, cfg.vgg_weight, cfg.vgg_batch)) for k, I in (("I0_hat", I0), ("I1_hat", I1)))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            train_step(model, opt, b, vgg, 1.0, cfg, device, prec)
         times[name] = (time.time() - t0) / cfg.bench
-        print(f"bench {name:12s} batch {B}  {times[name]:.3f} s/step  {B / times[name]:.1f} pairs/s  "
-              f"threads {cfg.threads}  device {device}")
-    if len(times) == 2:
-        print(f"bench VGG share of a step {100 * (1 - times['without VGG'] / times['with VGG']):.0f}%")
+        print(f"bench {name:5s} ({prec})  batch {B}  {times[name]:.3f} s/step  {B / times[name]:.1f} pairs/s  "
+              f"threads {cfg.threads}  device {device}  VGG {'on all pairs' if vgg is not None and not cfg.vgg_batch else cfg.vgg_batch if vgg is not None else 'off'}")
+    a = torch.randn(4096, 4096, device=device, dtype=torch.bfloat16)
+    a @ a
+    t0, reps = time.time(), 5
+    for _ in range(reps):
+        a @ a
+    gflops = 2 * 4096 ** 3 * reps / (time.time() - t0) / 1e9
+    print(f"bench fp32 {times['fp32']:.3f} s/step  fast {times['fast']:.3f} s/step  "
+          f"speedup {times['fp32'] / times['fast']:.2f}  matmul_bf16 {gflops:.0f} GFLOP/s")
 
 
 def main(argv=None):
     cfg = data.cli(TrainConfig, PRESETS, argv, description=__doc__.split("\n")[0])
-    bench(cfg) if cfg.bench else train(cfg)
+    if cfg.bench:
+        bench(cfg)
+    elif cfg.probe:
+        probe(cfg)
+    else:
+        train(cfg)
 
 
 if __name__ == "__main__":
