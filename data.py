@@ -2,13 +2,13 @@
 
     python data.py --tiny                          # 1024 pairs into data/tiny, ~30 s on 2 cores
     python data.py --n 60000 --out data/train      # the paper's training set
-    python data.py --compare-goals ../shared/goals # is our world the authors' world?
+    python data.py --compare-goals goals # is our world the authors' world?
 
 The paper: "we simulated dropping a block on top of a platform containing up to four other blocks
 ... 60,000 training images using the MuJoCo simulator ... ground truth segmentations corresponding
 to visible portions of objects". Each training pair is (I0, I1): I0 shows one block held mid-air
 above 1-4 settled blocks, I1 shows the scene after the held block was released and everything
-came to rest. The facts below come from the authors' generator (../shared/SPEC.md).
+came to rest. The facts below come from the authors' generator (SPEC.md of the workplace, summarised in goals/README.md).
 
 Scene (world frame: x right, y away from the camera is negative, z up)
 - physics: timestep 0.002 s, MuJoCo's default contacts; gravity -9.81 z.
@@ -781,7 +781,7 @@ def goal_sets(folder) -> list[Path]:
         return [folder]
     sets = sorted(p.parent for p in folder.glob("*/goals.json"))
     if not sets:
-        raise UserError(f"no goals.json in {folder} or its sub-folders: point at a goal set such as ../shared/goals/pyramid")
+        raise UserError(f"no goals.json in {folder} or its sub-folders: point at a goal set such as goals/pyramid")
     return sets
 
 
@@ -790,7 +790,7 @@ def load_goals(set_dir) -> list[dict]:
     set_dir = Path(set_dir)
     path = set_dir / "goals.json"
     if not path.exists():
-        raise UserError(f"{set_dir} has no goals.json: point at a goal set such as ../shared/goals/pyramid")
+        raise UserError(f"{set_dir} has no goals.json: point at a goal set such as goals/pyramid")
     try:
         meta = json.loads(path.read_text())
         masks = np.load(set_dir / "masks.npz") if (set_dir / "masks.npz").exists() else None

@@ -1,10 +1,10 @@
 """plan.py -- planning with the learned model: build goal towers (O2P2, Janner et al. ICLR 2019,
 Sections 2.5, 4.2 and 4.3, Algorithm 1), and score the builds as Table 1 does.
 
-    python plan.py --goals ../shared/goals/pyramid --limit 3      # ours, results/o2p2_pretrained.pt
+    python plan.py --goals goals/pyramid --limit 3      # ours, results/o2p2_pretrained.pt
 
-    python plan.py --method oracle-objects --goals ../shared/goals --limit 3   # every set, 3 goals each
-    python plan.py --table --goals ../shared/goals --limit 5      # Table 1 -> results/table1.md
+    python plan.py --method oracle-objects --goals goals --limit 3   # every set, 3 goals each
+    python plan.py --table --goals goals --limit 5      # Table 1 -> results/table1.md
     python plan.py --figures                                      # Figs. 6, 7, 9 -> results/fig*.png
 
 Algorithm 1 (Planning Procedure), as the paper writes it:
@@ -88,7 +88,7 @@ class PlanConfig:
     """Build goal towers with Algorithm 1 + CEM and score them."""
     checkpoint: str = "results/o2p2_pretrained.pt"
     "trained O2P2 weights (train.load_model); the oracle methods do not need them"
-    goals: str = "../shared/goals/pyramid"
+    goals: str = "goals/pyramid"
     "a goal set (goals.json, <id>.png, masks.npz) or a folder of sets"
     method: str = "ours"
     "ours | nophysics | oracle-pixels | oracle-objects"
@@ -154,7 +154,7 @@ class PlanConfig:
     "write the paper's Figs. 6, 7 and 9 under results/ (goal sets from --figure-goals)"
     diagnose: bool = False
     "instead of building: on the true partial towers, score each goal block's true action against CEM's best (which part is to blame)"
-    figure_goals: str = "../shared/goals"
+    figure_goals: str = "goals"
     "folder holding the pyramid and air-cube sets, for --figures"
 
 

@@ -126,10 +126,7 @@ def test_goal_file_with_unknown_shape_is_refused(tmp_path):
 
 
 def test_our_world_renders_the_public_goals():
-    shared = HERE.parent / "shared/goals/stacked"
-    if not shared.exists():
-        pytest.skip("../shared/goals not present")
-    iou, mae = data.compare_goals(shared, figure="")
+    iou, mae = data.compare_goals(HERE / "goals/stacked", figure="")
     assert iou > 0.98 and mae < 1.5
 
 
@@ -226,7 +223,7 @@ def test_train_bad_input_is_one_clear_line(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Planning (issue: plan.py)
 # ---------------------------------------------------------------------------------------------
-GOALS = Path(__file__).resolve().parent.parent / "shared/goals"
+GOALS = HERE / "goals"  # the repository's own copy of the public goal towers
 
 
 # -- the metric --------------------------------------------------------------------------------
