@@ -1,4 +1,4 @@
-"""data.py -- the block world of O2P2 (Janner et al., ICLR 2019), Section 4.1, plus shared helpers.
+"""data.py -- the block world of O2P2 (Janner et al., ICLR 2019), Section 4.1.
 
     python data.py --tiny                          # 1024 pairs into data/tiny, ~30 s on 2 cores
     python data.py --n 60000 --out data/train      # the paper's training set
@@ -20,7 +20,9 @@ Scene (world frame: x right, y away from the camera is negative, z up)
 - materials: the sampled rgb, specular 0, shininess 0, emission 0.25.
 - shapes (meshes, body frame at the bounding-box centre):
   cube 0.8 x 0.8 x 0.8;  horizontal_rectangle 1.6 x 0.8 x 0.8 (long axis x);
-  tetrahedron -- the paper's "triangle", a square pyramid with a 0.8 x 0.8 base and height 0.8.
+  tetrahedron -- the paper's "triangle", a square pyramid with a 0.8 x 0.8 base and height 0.8,
+  its mesh raised PYRAMID_LIFT = 0.007 in its frame: fitted to the goal images (the json pyramids
+  rest lower than the cubes do; air-triangle mask IoU 0.979 -> 0.994, results/compare_goals.txt).
 - images: rendered at 128 x 128 and downsampled (antialiased bilinear, kernel [1 3 3 1]/8) to 64.
   A block's visible mask is its id in MuJoCo's segmentation render at 128, downsampled the same
   way, then > 0 (this reproduces the original's one-pixel dilation).
@@ -42,8 +44,11 @@ early stop gives the same resting state (the speeds are ~0) at a third of the co
 Stored per pair, padded to K = 5 objects with ``valid``: I0, I1 (uint8 64x64x3); M0, M1 visible
 masks (K, 64, 64); shape id, pos, quat (w, x, y, z) in both; rgb.  The held block is object 0.
 
-This file also holds the helpers every other script shares: the dataclass -> argparse ``cli``,
-``seed_everything``, ``Progress``, atomic writes, a tiny PNG codec and ``UserError``.
+The world is also what planning acts in (Sec. 2.5, Algorithm 1, line 15): ``World.drop`` releases
+a block among placed ones, ``random_goal`` makes new goal structures, ``true_action`` is the action
+that rebuilds a goal block.  At the end, under their own banner, are the helpers every script
+shares (the dataclass -> argparse ``cli``, ``Progress``, atomic writes, a PNG codec, ``UserError``):
+plumbing, not part of the paper.
 """
 from __future__ import annotations
 
@@ -77,11 +82,665 @@ FLOOR_Z = -0.5
 STEADY_TOL = 0.005    # m/s and rad/s
 STEADY_PATIENCE = 50  # steps (0.1 s) every speed must stay under STEADY_TOL
 PARK_Y = 60.0         # unused blocks float (gravity compensated) behind the camera
+PYRAMID_LIFT = 0.007  # the pyramid's mesh sits this much above its bounding-box centre (fitted to the goal pngs)
 
 
 # ----------------------------------------------------------------------------------------------
-# Shared helpers: errors, configuration, seeding, progress, atomic files, PNG
+# Blocks and the MuJoCo scene
 # ----------------------------------------------------------------------------------------------
+@dataclass
+class Block:
+    """One block: ``shape`` in SHAPES, ``pos`` (3,), ``quat`` (w, x, y, z), ``rgb`` in [0, 1]."""
+    shape: str
+    pos: np.ndarray
+    quat: np.ndarray = field(default_factory=lambda: np.array([1.0, 0, 0, 0]))
+    rgb: np.ndarray = field(default_factory=lambda: np.array([0.8, 0.2, 0.2]))
+
+    def __post_init__(self):
+        self.shape = SHAPE_ALIASES.get(self.shape, self.shape)
+        if self.shape not in SHAPES:
+            raise UserError(f"unknown shape {self.shape!r}: use one of {', '.join(SHAPES)} (or 'triangle')")
+        self.pos = np.asarray(self.pos, float).reshape(3)
+        self.quat = np.asarray(self.quat, float).reshape(4)
+        self.rgb = np.asarray(self.rgb, float).reshape(3)
+
+    def to_json(self) -> dict:
+        return {"shape": self.shape, "pos": self.pos.round(6).tolist(), "quat": self.quat.round(6).tolist(),
+                "rgb": self.rgb.round(6).tolist()}
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """Rotation about z as (w, x, y, z).
+
+    >>> yaw_quat(0.0).tolist()
+    [1.0, 0.0, 0.0, 0.0]
+    """
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def _vertices(shape: str, lift: float = PYRAMID_LIFT) -> str:
+    hx, hy, hz = HALF[shape]
+    if shape == "tetrahedron":  # square pyramid, frame at the bounding-box centre, the mesh raised by `lift`
+        v = [(sx * hx, sy * hy, lift - hz) for sx in (-1, 1) for sy in (-1, 1)] + [(0, 0, lift + hz)]
+    else:
+        v = [(sx * hx, sy * hy, sz * hz) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+    return " ".join(f"{c:g}" for p in v for c in p)
+
+
+def scene_xml(capacity: dict[str, int], pyramid_lift: float = PYRAMID_LIFT) -> str:
+    """MJCF of the scene with ``capacity[shape]`` blocks of each shape (unused ones are parked)."""
+    bodies, mats = [], []
+    for s in SHAPES:
+        for i in range(capacity.get(s, 0)):
+            n = f"{s}_{i}"
+            mats.append(f'<material name="m_{n}" rgba="0.5 0.5 0.5 1" specular="0" shininess="0" emission="0.25"/>')
+            bodies.append(f'<body name="{n}" pos="{len(bodies) * 3} {PARK_Y} 0" gravcomp="1"><freejoint/>'
+                          f'<geom name="{n}" type="mesh" mesh="{s}" material="m_{n}"/></body>')
+    meshes = "".join(f'<mesh name="{s}" vertex="{_vertices(s, pyramid_lift)}"/>' for s in SHAPES)
+    wall = 'rgba="0 0 0 0" group="3"'  # invisible (group 3 is never drawn) but collides
+    return f"""<mujoco model="o2p2 block world">
+  <compiler angle="radian"/>
+  <option timestep="0.002"/>
+  <visual><global offwidth="{RENDER}" offheight="{RENDER}"/><quality offsamples="0" shadowsize="2048"/></visual>
+  <asset>{meshes}
+    <material name="floor" rgba="0.9 0.9 0.9 1" emission="0.25"/>
+    {''.join(mats)}
+  </asset>
+  <worldbody>
+    <camera name="cam" pos="0 5 1" euler="-1.57 0 0" fovy="45"/>
+    <light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 4"/>
+    <light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 1"/>
+    <geom name="floor" type="plane" pos="0 0 {FLOOR_Z}" size="5 5 0.1" material="floor"/>
+    <geom name="wall_back" type="box" pos="0 -4.1 0" size="20 0.1 20" {wall}/>
+    <geom name="wall_left" type="box" pos="-3.1 0 0" size="0.1 20 20" {wall}/>
+    <geom name="wall_right" type="box" pos="3.1 0 0" size="0.1 20 20" {wall}/>
+    {''.join(bodies)}
+  </worldbody>
+</mujoco>"""
+
+
+def downsample2(x: np.ndarray) -> np.ndarray:
+    """Antialiased bilinear 2x downsample (PIL / torch ``antialias=True``): separable kernel
+    [1, 3, 3, 1] / 8 at stride 2, renormalised at the borders.  (H, W, ...) -> (H/2, W/2, ...).
+
+    >>> downsample2(np.ones((4, 4))).tolist()
+    [[1.0, 1.0], [1.0, 1.0]]
+    """
+    x = np.asarray(x, np.float32)
+
+    def along(a, axis):
+        a = np.moveaxis(a, axis, 0)
+        p = np.concatenate([a[:1] * 0, a, a[:1] * 0], 0)  # zero pad, renormalise below
+        out = p[0:-2:2] * 1 + p[1:-1:2] * 3 + p[2::2] * 3 + p[3::2] * 1
+        wsum = np.full(out.shape[0], 8.0, np.float32)
+        wsum[0] = wsum[-1] = 7.0
+        out = out / wsum.reshape((-1,) + (1,) * (out.ndim - 1))
+        return np.moveaxis(out, 0, axis)
+
+    return along(along(x, 0), 1)
+
+
+class World:
+    """A MuJoCo block world holding up to ``capacity[shape]`` blocks of each shape.
+
+    The model is compiled once; ``reset(blocks)`` moves the needed bodies into the scene and
+    parks the rest behind the camera with gravity compensation, so resetting costs microseconds
+    (compiling the XML and making a GL context cost milliseconds).
+
+    >>> w = World.from_blocks([Block("cube", [0, 0, 1.0])])
+    >>> steps = w.settle()
+    >>> round(float(w.blocks()[0].pos[2]), 2)   # resting on the floor: -0.5 + 0.4
+    -0.1
+    >>> w.masks().shape, w.render().shape, w.render().dtype
+    ((1, 64, 64), (64, 64, 3), dtype('uint8'))
+    """
+
+    def __init__(self, capacity: dict[str, int] | int = 5, shadows: bool = False, pyramid_lift: float = PYRAMID_LIFT):
+        self.capacity = {s: capacity for s in SHAPES} if isinstance(capacity, int) else dict(capacity)
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.capacity, pyramid_lift))
+        self.pyramid_lift = pyramid_lift
+        self.data = mujoco.MjData(self.model)
+        self.slots = {s: [self.model.body(f"{s}_{i}").id for i in range(self.capacity.get(s, 0))] for s in SHAPES}
+        self.renderer = None
+        self.shadows = shadows
+        self.active: list[int] = []  # body ids of the blocks in the scene, in the order given
+        self.shape_of: list[str] = []
+        self.opt = mujoco.MjvOption()
+        self.opt.geomgroup[3] = 0  # the invisible walls
+
+    @classmethod
+    def from_blocks(cls, blocks: list[Block], shadows: bool = False) -> "World":
+        """Build a model that fits exactly these blocks and put them in it."""
+        cap = {s: sum(b.shape == s for b in blocks) for s in SHAPES}
+        w = cls(cap, shadows=shadows)
+        w.reset(blocks)
+        return w
+
+    # -- state ------------------------------------------------------------------------------
+    def _qadr(self, body: int) -> tuple[int, int]:
+        j = self.model.body_jntadr[body]
+        return self.model.jnt_qposadr[j], self.model.jnt_dofadr[j]
+
+    def reset(self, blocks: list[Block]) -> None:
+        """Put ``blocks`` in the scene (at rest), park every other body."""
+        m, d = self.model, self.data
+        need = {s: sum(b.shape == s for b in blocks) for s in SHAPES}
+        for s in SHAPES:
+            if need[s] > len(self.slots[s]):
+                raise UserError(f"{need[s]} blocks of shape {s} but this World holds {len(self.slots[s])}: "
+                                f"make it with World(capacity=...) or World.from_blocks")
+        mujoco.mj_resetData(m, d)
+        self.active, self.shape_of = [], []
+        used = {s: 0 for s in SHAPES}
+        for b in blocks:
+            body = self.slots[b.shape][used[b.shape]]
+            used[b.shape] += 1
+            self.active.append(body)
+            self.shape_of.append(b.shape)
+        for s in SHAPES:
+            for body in self.slots[s][used[s]:]:
+                self._park(body)
+        for i, b in enumerate(blocks):
+            self.set_block(i, b)
+        mujoco.mj_forward(m, d)
+
+    def _park(self, body: int) -> None:
+        qa, va = self._qadr(body)
+        self.data.qpos[qa:qa + 7] = [3.0 * body, PARK_Y, 0, 1, 0, 0, 0]
+        self.data.qvel[va:va + 6] = 0
+        self.model.body_gravcomp[body] = 1.0
+
+    def set_block(self, i: int, b: Block) -> None:
+        """Move active block ``i`` to ``b``'s pose and colour, at rest."""
+        body = self.active[i]
+        qa, va = self._qadr(body)
+        self.data.qpos[qa:qa + 3] = b.pos
+        self.data.qpos[qa + 3:qa + 7] = b.quat / np.linalg.norm(b.quat)
+        self.data.qvel[va:va + 6] = 0
+        self.model.body_gravcomp[body] = 0.0
+        self.model.mat_rgba[self.model.geom_matid[self.model.body_geomadr[body]]] = [*b.rgb, 1.0]
+
+    def blocks(self) -> list[Block]:
+        """The ground-truth state of every active block, in the order given to ``reset``."""
+        out = []
+        for body, s in zip(self.active, self.shape_of):
+            qa, _ = self._qadr(body)
+            rgb = self.model.mat_rgba[self.model.geom_matid[self.model.body_geomadr[body]]][:3]
+            out.append(Block(s, self.data.qpos[qa:qa + 3].copy(), self.data.qpos[qa + 3:qa + 7].copy(), rgb.copy()))
+        return out
+
+    def speeds(self) -> np.ndarray:
+        """Largest |qvel| component of each active block."""
+        return np.array([np.abs(self.data.qvel[self._qadr(b)[1]:self._qadr(b)[1] + 6]).max() for b in self.active])
+
+    # -- physics ----------------------------------------------------------------------------
+    def hold(self, i: int) -> None:
+        """Hold active block ``i`` in mid-air: zero velocity and gravity compensated, so it stays
+        exactly where it is (the scene is built so that nothing touches it)."""
+        body = self.active[i]
+        self.data.qvel[self._qadr(body)[1]:][:6] = 0
+        self.model.body_gravcomp[body] = 1.0
+
+    def release(self, i: int) -> None:
+        """Let go of active block ``i``: gravity acts on it again."""
+        self.model.body_gravcomp[self.active[i]] = 0.0
+
+    def step(self, n: int = 1) -> None:
+        """Simulate ``n`` physics steps of 0.002 s."""
+        mujoco.mj_step(self.model, self.data, nstep=n)
+
+    def settle(self, max_steps: int = 1000, tol: float = STEADY_TOL, patience: int = STEADY_PATIENCE,
+               every: int = 10) -> int:
+        """Step until every block's speed stays below ``tol`` for ``patience`` steps (checked every
+        ``every`` steps), or ``max_steps``.  Returns the number of steps taken."""
+        dofs = np.concatenate([np.arange(6) + self._qadr(b)[1] for b in self.active])
+        calm, t = 0, 0
+        while t < max_steps:
+            n = min(every, max_steps - t)
+            self.step(n)
+            t += n
+            calm = calm + n if np.abs(self.data.qvel[dofs]).max() < tol else 0
+            if calm >= patience:
+                break
+        return t
+
+    def overlaps(self, i: int, margin: float = 0.0) -> bool:
+        """Does active block ``i`` penetrate anything (floor, walls, another block)?"""
+        mujoco.mj_forward(self.model, self.data)
+        geom = self.model.body_geomadr[self.active[i]]
+        for c in self.data.contact[:self.data.ncon]:
+            if geom in (c.geom1, c.geom2) and c.dist < -margin:
+                return True
+        return False
+
+    def drop(self, placed: list[Block], block: Block, settle_steps: int = 1000) -> list[Block]:
+        """Hold ``block`` at its pose beside the ``placed`` blocks, release it, let everything
+        settle; returns the new state (``placed`` then the new block).  A hand cannot put a block
+        inside another: a pose that overlaps something is raised by 0.05 until it overlaps nothing.
+        (Planning's Algorithm 1, line 15, and the oracles' simulator.)"""
+        block = Block(block.shape, block.pos.copy(), block.quat, block.rgb)
+        self.reset(placed + [block])
+        i = len(placed)
+        while self.overlaps(i, margin=1e-3) and block.pos[2] < 8:
+            block.pos[2] += 0.05
+            self.set_block(i, block)
+        self.settle(max_steps=settle_steps)
+        return self.blocks()
+
+    # -- rendering --------------------------------------------------------------------------
+    def _render128(self, segmentation: bool) -> np.ndarray:
+        if self.renderer is None:
+            self.renderer = mujoco.Renderer(self.model, RENDER, RENDER)
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
+        r = self.renderer
+        if segmentation:
+            r.enable_segmentation_rendering()
+        else:
+            r.disable_segmentation_rendering()
+        r.update_scene(self.data, camera="cam", scene_option=self.opt)
+        return r.render()[::-1]  # the camera's up is world -z: flip so +z is up in the image
+
+    def render(self) -> np.ndarray:
+        """RGB, uint8 (64, 64, 3): rendered at 128 and downsampled."""
+        return np.clip(np.round(downsample2(self._render128(False))), 0, 255).astype(np.uint8)
+
+    def masks(self) -> np.ndarray:
+        """Visible (occlusion-aware) mask of each active block, bool (N, 64, 64)."""
+        seg = self._render128(True)[..., 0]  # geom id per pixel, -1 for background
+        geoms = self.model.body_geomadr[self.active]
+        full = (seg[None] == geoms[:, None, None]).astype(np.float32)  # (N, 128, 128)
+        return downsample2(full.transpose(1, 2, 0)).transpose(2, 0, 1) > 0
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+
+
+def render_segment(world: World, block: Block) -> tuple[np.ndarray, np.ndarray]:
+    """Algorithm 1, line 6: observe an action as a segment, the block held at its pose alone in
+    the scene and the image masked to it.  ``world`` must have room for one ``block.shape``.
+    Returns (segment uint8 (64, 64, 3), mask bool (64, 64))."""
+    world.reset([block])
+    mask = world.masks()[0]  # (64, 64)
+    return world.render() * mask[..., None], mask
+
+
+def scene_world(n: int, shadows: bool = False, cache: dict = {}) -> World:
+    """A World that fits n blocks of any shapes (cached: compiling one costs milliseconds)."""
+    key = (n, shadows)
+    if key not in cache:
+        cache[key] = World({s: max(n, 1) for s in SHAPES}, shadows=shadows)
+    return cache[key]
+
+
+# ----------------------------------------------------------------------------------------------
+# Sampling a training pair
+# ----------------------------------------------------------------------------------------------
+def random_rgb(rng: np.random.Generator) -> np.ndarray:
+    return np.array(colorsys.hsv_to_rgb(rng.uniform(0, 1), rng.uniform(0.5, 1), rng.uniform(0.5, 1)))
+
+
+def random_yaw(shape: str, rng: np.random.Generator) -> np.ndarray:
+    return yaw_quat(0.0 if shape == "horizontal_rectangle" else rng.uniform(0, np.pi))
+
+
+def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4) -> dict:
+    """Sample one (I0, I1) pair; ``world`` needs capacity for K blocks of every shape.
+    Returns unpadded arrays (N = number of blocks, held block first) and a few counters."""
+    n_rest = int(rng.integers(1, max_resting + 1))
+    shapes = [SHAPES[i] for i in rng.integers(0, 3, n_rest + 1)]  # shapes[0] is the held block
+    rest = [Block(s, [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0), float(z)], random_yaw(s, rng), random_rgb(rng))
+            for z, s in enumerate(shapes[1:])]
+    held = Block(shapes[0], [0, PARK_Y, 20.0], random_yaw(shapes[0], rng), random_rgb(rng))
+    world.reset([held] + rest)
+    world.hold(0)  # the held block waits out of view while the platform settles
+    steps_rest = world.settle(max_steps=2000)
+    settled = world.blocks()
+    for tries in range(1, 101):
+        if rng.random() < 0.5:  # above an existing block
+            b = settled[1 + int(rng.integers(n_rest))]
+            # differs from the original (z = b.z + U(0.4, 0.8), which always overlaps and is resampled):
+            # the 0.4-0.8 gap is measured from b's centre to the held block's bottom face plus 0.4.
+            pos = [b.pos[0], b.pos[1], b.pos[2] + 0.8 + rng.uniform(0.0, 0.4)]
+        else:
+            pos = [rng.uniform(-1.75, 1.75), rng.uniform(-0.5, 0), rng.uniform(0, 3)]
+        held.pos = np.array(pos)
+        world.set_block(0, held)
+        world.hold(0)
+        if not world.overlaps(0):
+            break
+    I0, M0, S0 = world.render(), world.masks(), world.blocks()
+    world.release(0)
+    steps_drop = world.settle(max_steps=1000)
+    I1, M1, S1 = world.render(), world.masks(), world.blocks()
+    return dict(I0=I0, I1=I1, M0=M0, M1=M1, S0=S0, S1=S1, steps=steps_rest + steps_drop, tries=tries)
+
+
+def pad_pair(p: dict) -> dict:
+    """Pad one ``sample_pair`` result to K objects: the arrays stored in a shard."""
+    n = len(p["S0"])
+    out = {"I0": p["I0"], "I1": p["I1"], "valid": np.arange(K) < n,
+           "M0": np.zeros((K, IMG, IMG), bool), "M1": np.zeros((K, IMG, IMG), bool),
+           "shape": np.full(K, -1, np.int8), "rgb": np.zeros((K, 3), np.float32)}
+    out["M0"][:n], out["M1"][:n] = p["M0"], p["M1"]
+    for t in "01":
+        out["pos" + t], out["quat" + t] = np.zeros((K, 3), np.float32), np.zeros((K, 4), np.float32)
+        for k, b in enumerate(p["S" + t]):
+            out["pos" + t][k], out["quat" + t][k] = b.pos, b.quat
+    for k, b in enumerate(p["S0"]):
+        out["shape"][k], out["rgb"][k] = SHAPES.index(b.shape), b.rgb
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Dataset: shards on disk, generation with workers, resume, loading
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class DataConfig:
+    """Generate (I0, I1) training pairs of the block world."""
+    n: int = 2000
+    "number of pairs"
+    out: str = "data/train"
+    "output folder (shards + config.json); an interrupted run resumes here"
+    seed: int = 0
+    "pair i is sampled from numpy Generator([seed, i]): data depends on the seed only"
+    workers: int = 2
+    "processes (one MuJoCo world and GL context each)"
+    shard: int = 500
+    "pairs per shard file, at most: a small job is cut into one shard per worker (a dataset keeps the shard size it was started with)"
+    shadows: bool = False
+    "render shadow maps (the goal images have them; far slower per frame: README gives the cost)"
+    compare_goals: str = ""
+    "instead of generating: re-render every goal set under this folder and compare with its png/masks"
+    figure: str = "results/compare_goals.png"
+    "with --compare-goals: where the original | ours picture goes"
+
+
+DATA_PRESETS = {"tiny": dict(n=1024, out="data/tiny", shard=256), "paper": dict(n=60000, out="data/train")}
+_STORED = ("n", "seed", "shard", "shadows")  # config fields written to config.json
+_DEFINING = ("n", "seed", "shadows")  # those that define the data (the shard size is only its layout)
+
+
+def _gen_shard(args) -> tuple[int, float, int]:
+    cfg, lift, idx, path = args
+    world = _worker_world(cfg.shadows, lift)
+    lo, hi = idx * cfg.shard, min((idx + 1) * cfg.shard, cfg.n)
+    pairs, steps = [], 0
+    for i in range(lo, hi):
+        p = sample_pair(world, np.random.default_rng([cfg.seed, i]))
+        steps += p["steps"]
+        pairs.append(pad_pair(p))
+    arrays = {k: np.stack([p[k] for p in pairs]) for k in pairs[0]}
+    arrays["M0"] = np.packbits(arrays["M0"], axis=-1)  # (S, K, 64, 8): masks stored as bits
+    arrays["M1"] = np.packbits(arrays["M1"], axis=-1)
+    atomic_write(path, lambda p: np.savez(open(p, "wb"), **arrays))
+    return idx, hi - lo, steps
+
+
+_WORLD = None
+
+
+def _worker_world(shadows: bool, lift: float) -> World:
+    global _WORLD
+    if _WORLD is None or (_WORLD.shadows, _WORLD.pyramid_lift) != (shadows, lift):
+        _WORLD = World(K, shadows=shadows, pyramid_lift=lift)
+    return _WORLD
+
+
+def shard_paths(cfg: DataConfig) -> list[Path]:
+    return [Path(cfg.out) / f"shard_{i:05d}.npz" for i in range((cfg.n + cfg.shard - 1) // cfg.shard)]
+
+
+def generate(cfg: DataConfig) -> None:
+    """Write ``cfg.n`` pairs as shards under ``cfg.out``; skips shards already there (resume)."""
+    if cfg.n <= 0:
+        raise UserError(f"--n must be a positive number of pairs, got {cfg.n}")
+    if cfg.shard <= 0 or cfg.workers <= 0:
+        raise UserError("--shard and --workers must be positive")
+    out = Path(cfg.out)
+    if (out / "config.json").exists():  # resume: the data is the stored one, in the stored shard size
+        old = json.loads((out / "config.json").read_text())
+        if any(old.get(k) != getattr(cfg, k) for k in _DEFINING):
+            raise UserError(f"{out} holds another dataset ({ {k: old.get(k) for k in _DEFINING} }); "
+                            f"use another --out, or delete {out} to regenerate")
+        cfg = dataclasses.replace(cfg, shard=old.get("shard", cfg.shard))
+        lift = old.get("pyramid_lift", 0.0)  # datasets made before the fit have the pyramid at its centre
+    elif out.exists() and any(out.glob("shard_*.npz")):
+        raise UserError(f"{out} has shards but no config.json: use another --out or delete it")
+    else:  # pair i comes from Generator([seed, i]) whatever the shard size: cut small jobs so every worker has one
+        cfg, lift = dataclasses.replace(cfg, shard=min(cfg.shard, -(-cfg.n // cfg.workers))), PYRAMID_LIFT
+        write_json(out / "config.json", {**{k: getattr(cfg, k) for k in _STORED}, "pyramid_lift": lift})
+    todo = [(cfg, lift, i, p) for i, p in enumerate(shard_paths(cfg)) if not p.exists()]
+    done = cfg.n - sum(min(cfg.shard, cfg.n - i * cfg.shard) for _, _, i, _ in todo)
+    if done:
+        print(f"resuming: {done} of {cfg.n} pairs already in {out}")
+    prog = Progress(cfg.n, start=done, unit="pairs", name="pairs")
+    t0, steps = time.time(), 0
+    if cfg.workers == 1:
+        results = map(_gen_shard, todo)
+    else:
+        import multiprocessing as mp
+        pool = mp.get_context("spawn").Pool(cfg.workers)
+        results = pool.imap_unordered(_gen_shard, todo)
+    for _, n, s in results:
+        done, steps = done + n, steps + s
+        prog.update(done, force=done == cfg.n, shards=f"{len(list(out.glob('shard_*.npz')))}/{len(shard_paths(cfg))}")
+    if cfg.workers > 1:
+        pool.close()
+    dt = time.time() - t0
+    if todo:
+        n_new = sum(min(cfg.shard, cfg.n - i * cfg.shard) for _, _, i, _ in todo)
+        print(f"generated {n_new} pairs in {dt:.1f}s: {n_new / dt:.1f} pairs/s with {cfg.workers} workers, "
+              f"{steps / n_new:.0f} physics steps per pair")
+    write_png(out / "samples.png", sample_figure(load_shard(shard_paths(cfg)[0])))
+    print(f"wrote {out / 'samples.png'} (I0 | its masks | I1 | its masks)")
+    print(f"dataset {out}  pairs {cfg.n}  shards {len(shard_paths(cfg))}")
+
+
+def sample_figure(d: dict, n: int = 4) -> np.ndarray:
+    """Rows of I0 | its K masks | I1 | its K masks, for the first ``n`` pairs (held block first)."""
+    grey = lambda m: np.repeat(m[..., None].astype(np.uint8) * 255, 3, -1)
+    return image_grid([[d["I0"][i]] + [grey(m) for m in d["M0"][i]] + [d["I1"][i]] + [grey(m) for m in d["M1"][i]]
+                       for i in range(min(n, len(d["I0"])))])
+
+
+def load_dataset(folder) -> dict[str, np.ndarray]:
+    """All shards of a dataset folder as numpy arrays (masks unpacked to bool (P, K, 64, 64))."""
+    folder = Path(folder)
+    if not (folder / "config.json").exists():
+        raise UserError(f"no dataset at {folder} (no config.json): make one with "
+                        f"`python data.py --out {folder}` (or --tiny)")
+    cfg = json.loads((folder / "config.json").read_text())
+    paths = shard_paths(DataConfig(n=cfg["n"], shard=cfg["shard"], out=str(folder)))
+    missing = [p.name for p in paths if not p.exists()]
+    if missing:
+        raise UserError(f"{folder} is incomplete ({len(missing)} of {len(paths)} shards missing): "
+                        f"rerun `python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to finish it")
+    parts = []
+    for p in paths:
+        try:
+            parts.append(load_shard(p))
+        except Exception as e:  # zipfile / pickle / value errors all mean the same to a user
+            raise UserError(f"corrupt shard {p} ({type(e).__name__}): delete it and rerun "
+                            f"`python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to remake it")
+    return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+
+
+def load_shard(path) -> dict[str, np.ndarray]:
+    """One shard's arrays, masks unpacked to bool (P, K, 64, 64)."""
+    with np.load(path) as z:
+        out = {k: z[k] for k in z.files}
+    for m in ("M0", "M1"):
+        if m in out:  # a dataset may lack M1 (the probes then say so)
+            out[m] = np.unpackbits(out[m], axis=-1, count=IMG).astype(bool)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Goals: the public goal towers, and checking that our world renders them as the authors did
+# ----------------------------------------------------------------------------------------------
+def goal_sets(folder) -> list[Path]:
+    """``folder`` itself if it holds goals.json, else its sub-folders that do."""
+    folder = Path(folder)
+    if (folder / "goals.json").exists():
+        return [folder]
+    sets = sorted(p.parent for p in folder.glob("*/goals.json"))
+    if not sets:
+        raise UserError(f"no goals.json in {folder} or its sub-folders: point at a goal set such as goals/pyramid")
+    return sets
+
+
+def load_goals(set_dir) -> list[dict]:
+    """A goal set as a list of {id, blocks: [Block], image: uint8 or None, masks: bool or None}."""
+    set_dir = Path(set_dir)
+    path = set_dir / "goals.json"
+    if not path.exists():
+        raise UserError(f"{set_dir} has no goals.json: point at a goal set such as goals/pyramid")
+    try:
+        meta = json.loads(path.read_text())
+        masks = np.load(set_dir / "masks.npz") if (set_dir / "masks.npz").exists() else None
+        goals = []
+        for g in meta["goals"]:
+            try:
+                blocks = [Block(b["shape"], b["pos"], b["quat"], b["rgb"]) for b in g["blocks"]]
+            except UserError as e:
+                raise UserError(f"{path}, goal {g.get('id')}: {e}")
+            img = set_dir / g.get("image", f"{g['id']}.png")
+            goals.append({"id": g["id"], "blocks": blocks,
+                          "image": read_png(img)[..., :3] if img.exists() else None,
+                          "masks": masks[str(g["id"])] if masks is not None and str(g["id"]) in masks else None})
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"malformed goal file {path} ({type(e).__name__}: {e}); each goal needs "
+                        f"id and blocks with shape, pos, quat, rgb")
+    return goals
+
+
+def compare_goals(folder, figure: str, shadows: bool = True) -> tuple[float, float]:
+    """Re-render every goal from its json state and compare with its png and masks."""
+    ious, maes, rows, n = [], [], [], 0
+    for set_dir in goal_sets(folder):
+        goals = load_goals(set_dir)
+        cap = {s: max(sum(b.shape == s for b in g["blocks"]) for g in goals) for s in SHAPES}
+        world = World(cap, shadows=shadows)
+        s_iou, s_mae = [], []
+        for g in goals:
+            world.reset(g["blocks"])
+            img, m = world.render(), world.masks()
+            if g["image"] is not None:
+                s_mae.append(np.abs(img.astype(float) - g["image"]).mean())
+            if g["masks"] is not None:
+                inter = (m & g["masks"]).sum((1, 2))
+                union = (m | g["masks"]).sum((1, 2))
+                s_iou.extend((inter / np.maximum(union, 1))[union > 0])
+            if len(rows) < 12 and any(g is h for h in goals[:2]):  # the first two goals of each set
+                rows.append([g["image"] if g["image"] is not None else img * 0, img])
+        world.close()
+        n += len(goals)
+        ious += s_iou
+        maes += s_mae
+        print(f"set {set_dir.name:26s} goals {len(goals):3d}  mask_iou {np.mean(s_iou):.4f}  pixel_mae {np.mean(s_mae):.3f}")
+    if figure:
+        pairs = [np.concatenate(r, 1) for r in rows]
+        write_png(figure, image_grid([pairs[i:i + 3] for i in range(0, len(pairs), 3)]))
+        print(f"wrote {figure} (original | ours)")
+    print(f"goals {n}  mask_iou {np.mean(ious):.4f}  pixel_mae {np.mean(maes):.3f}")
+    return float(np.mean(ious)), float(np.mean(maes))
+
+
+# ----------------------------------------------------------------------------------------------
+# Planning in this world (Sec. 2.5, 4.3): the action that rebuilds a goal block, new goals
+# ----------------------------------------------------------------------------------------------
+def true_action(b: Block) -> np.ndarray:
+    """The planner's action (shape id, x, y, z, yaw, r, g, b) that drops ``b`` exactly at its pose
+    (yaw read off its quaternion), (8,).
+
+    >>> true_action(Block("cube", [0.5, -0.2, -0.1], yaw_quat(0.3), [1, 0, 0])).round(2).tolist()
+    [0.0, 0.5, -0.2, -0.1, 0.3, 1.0, 0.0, 0.0]
+    """
+    w, x, y, z = b.quat
+    yaw = (2 * np.arctan2(z, w)) % np.pi  # a quarter-turn symmetric block: yaw mod pi is enough
+    return np.array([SHAPES.index(b.shape), *b.pos, 0.0 if b.shape == "horizontal_rectangle" else yaw, *b.rgb])
+
+
+def random_goal(rng: np.random.Generator, n_blocks: int, tries: int = 300, moved: float = 0.05,
+                shadows: bool = False, max_z: float = 2.4) -> dict:
+    """A random stable structure of ``n_blocks`` blocks, as a goal (id, blocks, image, masks),
+    in the spirit of the goal towers.  Blocks are dropped one by one, either on a free stretch of
+    floor or onto the top of a cube or rectangle already there (or, for a rectangle, across two
+    tops at the same height: a bridge).  A drop is kept only if no earlier block moved more than
+    ``moved``, the new block came to rest upright within 0.2 (in x, y) of where it was let go, and
+    below ``max_z`` (four layers; the planner releases blocks up to z = 3): a structure a planner
+    can rebuild block by block."""
+    world = scene_world(n_blocks, shadows)
+    blocks: list[Block] = []
+    half = lambda shape: HALF[shape][0] * (1.0 if shape == "horizontal_rectangle" else 1.2)  # x half-extent, yawed
+    fails = 0
+    for _ in range(tries):
+        if len(blocks) == n_blocks:
+            break
+        if fails > 30:  # a dead end (say, pyramids everywhere): start again
+            blocks, fails = [], 0
+        s = SHAPES[int(rng.integers(len(SHAPES)))]
+        tops = [b for b in blocks if b.shape != "tetrahedron"
+                and not any(c.pos[2] > b.pos[2] + 0.5 and abs(c.pos[0] - b.pos[0]) < 0.8 for c in blocks)]
+        pairs = [(a, b) for a in tops for b in tops if a.pos[0] < b.pos[0] and abs(a.pos[2] - b.pos[2]) < 0.05
+                 and b.pos[0] - a.pos[0] < 1.3]
+        u = rng.random()
+        if s == "horizontal_rectangle" and pairs and u < 0.5:  # a bridge across two tops
+            a, b = pairs[int(rng.integers(len(pairs)))]
+            x, y, z = (a.pos[0] + b.pos[0]) / 2, (a.pos[1] + b.pos[1]) / 2, a.pos[2] + 0.85
+        elif tops and u < 0.6:  # on top of a block
+            b = tops[int(rng.integers(len(tops)))]
+            x, y, z = b.pos[0] + rng.uniform(-0.15, 0.15), b.pos[1] + rng.uniform(-0.1, 0.1), b.pos[2] + 0.85
+        else:  # on the floor, clear of the blocks there
+            x, y, z = rng.uniform(-1.6 + half(s), 1.6 - half(s)), rng.uniform(-0.4, -0.1), -0.05
+            if any(abs(b.pos[0] - x) < half(b.shape) + half(s) + 0.05 for b in blocks if b.pos[2] < 0.2):
+                fails += 1
+                continue
+        new = Block(s, [x, y, z], random_yaw(s, rng), random_rgb(rng))
+        after = world.drop(blocks, new, 1000)
+        shift = max([np.abs(a.pos - b.pos).max() for a, b in zip(after, blocks)] + [0.0])
+        slid = np.hypot(*(after[-1].pos[:2] - new.pos[:2]))
+        w, qx, qy, qz = after[-1].quat
+        upright = 1 - 2 * (qx * qx + qy * qy) > 0.99  # the body z axis still points up
+        if shift < moved and slid < 0.2 and upright and after[-1].pos[2] < max_z and world.speeds().max() < 0.05:
+            blocks, fails = after, 0
+        else:
+            fails += 1
+    if len(blocks) < n_blocks:
+        raise UserError(f"could not build a stable structure of {n_blocks} blocks in {tries} drops; try fewer")
+    world.reset(blocks)
+    return {"id": f"random{n_blocks}", "blocks": blocks, "image": world.render(), "masks": world.masks()}
+
+
+def save_goal_set(goals: list[dict], folder) -> Path:
+    """Write goals as a set that ``load_goals`` reads: goals.json, <id>.png, masks.npz."""
+    folder = Path(folder)
+    meta = {"set": folder.name, "source": "data.random_goal", "quat": "w, x, y, z",
+            "goals": [{"id": g["id"], "image": f"{g['id']}.png", "blocks": [b.to_json() for b in g["blocks"]]}
+                      for g in goals]}
+    for g in goals:
+        write_png(folder / f"{g['id']}.png", g["image"])
+    atomic_write(folder / "masks.npz", lambda p: np.savez(open(p, "wb"), **{str(g["id"]): g["masks"] for g in goals}))
+    write_json(folder / "goals.json", meta)
+    return folder
+
+
+def main(argv=None):
+    cfg = cli(DataConfig, DATA_PRESETS, argv, description=__doc__.split("\n")[0])
+    if cfg.compare_goals:
+        compare_goals(cfg.compare_goals, cfg.figure)
+    else:
+        generate(cfg)
+
+
+
+# ==============================================================================================
+# Not part of the paper: helpers every script shares (errors, the dataclass -> argparse cli,
+# seeding, progress lines, atomic files, a PNG codec, image grids)
+# ==============================================================================================
 class UserError(Exception):
     """Bad input from the user: printed as one line, no traceback (see ``main_guard``)."""
 
@@ -300,554 +959,6 @@ def image_grid(rows: list[list[np.ndarray]], pad: int = 2) -> np.ndarray:
             im = im if im.ndim == 3 else np.repeat(im[..., None], 3, -1)
             out[pad + i * (h + pad):pad + i * (h + pad) + h, pad + j * (w + pad):pad + j * (w + pad) + w] = im
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# Blocks and the MuJoCo scene
-# ----------------------------------------------------------------------------------------------
-@dataclass
-class Block:
-    """One block: ``shape`` in SHAPES, ``pos`` (3,), ``quat`` (w, x, y, z), ``rgb`` in [0, 1]."""
-    shape: str
-    pos: np.ndarray
-    quat: np.ndarray = field(default_factory=lambda: np.array([1.0, 0, 0, 0]))
-    rgb: np.ndarray = field(default_factory=lambda: np.array([0.8, 0.2, 0.2]))
-
-    def __post_init__(self):
-        self.shape = SHAPE_ALIASES.get(self.shape, self.shape)
-        if self.shape not in SHAPES:
-            raise UserError(f"unknown shape {self.shape!r}: use one of {', '.join(SHAPES)} (or 'triangle')")
-        self.pos = np.asarray(self.pos, float).reshape(3)
-        self.quat = np.asarray(self.quat, float).reshape(4)
-        self.rgb = np.asarray(self.rgb, float).reshape(3)
-
-    def to_json(self) -> dict:
-        return {"shape": self.shape, "pos": self.pos.round(6).tolist(), "quat": self.quat.round(6).tolist(),
-                "rgb": self.rgb.round(6).tolist()}
-
-
-def yaw_quat(yaw: float) -> np.ndarray:
-    """Rotation about z as (w, x, y, z).
-
-    >>> yaw_quat(0.0).tolist()
-    [1.0, 0.0, 0.0, 0.0]
-    """
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-
-
-def _vertices(shape: str) -> str:
-    hx, hy, hz = HALF[shape]
-    if shape == "tetrahedron":  # square pyramid, frame at the bounding-box centre
-        v = [(sx * hx, sy * hy, -hz) for sx in (-1, 1) for sy in (-1, 1)] + [(0, 0, hz)]
-    else:
-        v = [(sx * hx, sy * hy, sz * hz) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
-    return " ".join(f"{c:g}" for p in v for c in p)
-
-
-def scene_xml(capacity: dict[str, int]) -> str:
-    """MJCF of the scene with ``capacity[shape]`` blocks of each shape (unused ones are parked)."""
-    bodies, mats = [], []
-    for s in SHAPES:
-        for i in range(capacity.get(s, 0)):
-            n = f"{s}_{i}"
-            mats.append(f'<material name="m_{n}" rgba="0.5 0.5 0.5 1" specular="0" shininess="0" emission="0.25"/>')
-            bodies.append(f'<body name="{n}" pos="{len(bodies) * 3} {PARK_Y} 0" gravcomp="1"><freejoint/>'
-                          f'<geom name="{n}" type="mesh" mesh="{s}" material="m_{n}"/></body>')
-    meshes = "".join(f'<mesh name="{s}" vertex="{_vertices(s)}"/>' for s in SHAPES)
-    wall = 'rgba="0 0 0 0" group="3"'  # invisible (group 3 is never drawn) but collides
-    return f"""<mujoco model="o2p2 block world">
-  <compiler angle="radian"/>
-  <option timestep="0.002"/>
-  <visual><global offwidth="{RENDER}" offheight="{RENDER}"/><quality offsamples="0" shadowsize="2048"/></visual>
-  <asset>{meshes}
-    <material name="floor" rgba="0.9 0.9 0.9 1" emission="0.25"/>
-    {''.join(mats)}
-  </asset>
-  <worldbody>
-    <camera name="cam" pos="0 5 1" euler="-1.57 0 0" fovy="45"/>
-    <light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 4"/>
-    <light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 1"/>
-    <geom name="floor" type="plane" pos="0 0 {FLOOR_Z}" size="5 5 0.1" material="floor"/>
-    <geom name="wall_back" type="box" pos="0 -4.1 0" size="20 0.1 20" {wall}/>
-    <geom name="wall_left" type="box" pos="-3.1 0 0" size="0.1 20 20" {wall}/>
-    <geom name="wall_right" type="box" pos="3.1 0 0" size="0.1 20 20" {wall}/>
-    {''.join(bodies)}
-  </worldbody>
-</mujoco>"""
-
-
-def downsample2(x: np.ndarray) -> np.ndarray:
-    """Antialiased bilinear 2x downsample (PIL / torch ``antialias=True``): separable kernel
-    [1, 3, 3, 1] / 8 at stride 2, renormalised at the borders.  (H, W, ...) -> (H/2, W/2, ...).
-
-    >>> downsample2(np.ones((4, 4))).tolist()
-    [[1.0, 1.0], [1.0, 1.0]]
-    """
-    x = np.asarray(x, np.float32)
-
-    def along(a, axis):
-        a = np.moveaxis(a, axis, 0)
-        p = np.concatenate([a[:1] * 0, a, a[:1] * 0], 0)  # zero pad, renormalise below
-        out = p[0:-2:2] * 1 + p[1:-1:2] * 3 + p[2::2] * 3 + p[3::2] * 1
-        wsum = np.full(out.shape[0], 8.0, np.float32)
-        wsum[0] = wsum[-1] = 7.0
-        out = out / wsum.reshape((-1,) + (1,) * (out.ndim - 1))
-        return np.moveaxis(out, 0, axis)
-
-    return along(along(x, 0), 1)
-
-
-class World:
-    """A MuJoCo block world holding up to ``capacity[shape]`` blocks of each shape.
-
-    The model is compiled once; ``reset(blocks)`` moves the needed bodies into the scene and
-    parks the rest behind the camera with gravity compensation, so resetting costs microseconds
-    (compiling the XML and making a GL context cost milliseconds).
-
-    >>> w = World.from_blocks([Block("cube", [0, 0, 1.0])])
-    >>> steps = w.settle()
-    >>> round(float(w.blocks()[0].pos[2]), 2)   # resting on the floor: -0.5 + 0.4
-    -0.1
-    >>> w.masks().shape, w.render().shape, w.render().dtype
-    ((1, 64, 64), (64, 64, 3), dtype('uint8'))
-    """
-
-    def __init__(self, capacity: dict[str, int] | int = 5, shadows: bool = False):
-        self.capacity = {s: capacity for s in SHAPES} if isinstance(capacity, int) else dict(capacity)
-        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.capacity))
-        self.data = mujoco.MjData(self.model)
-        self.slots = {s: [self.model.body(f"{s}_{i}").id for i in range(self.capacity.get(s, 0))] for s in SHAPES}
-        self.renderer = None
-        self.shadows = shadows
-        self.active: list[int] = []  # body ids of the blocks in the scene, in the order given
-        self.shape_of: list[str] = []
-        self.opt = mujoco.MjvOption()
-        self.opt.geomgroup[3] = 0  # the invisible walls
-
-    @classmethod
-    def from_blocks(cls, blocks: list[Block], shadows: bool = False) -> "World":
-        """Build a model that fits exactly these blocks and put them in it."""
-        cap = {s: sum(b.shape == s for b in blocks) for s in SHAPES}
-        w = cls(cap, shadows=shadows)
-        w.reset(blocks)
-        return w
-
-    # -- state ------------------------------------------------------------------------------
-    def _qadr(self, body: int) -> tuple[int, int]:
-        j = self.model.body_jntadr[body]
-        return self.model.jnt_qposadr[j], self.model.jnt_dofadr[j]
-
-    def reset(self, blocks: list[Block]) -> None:
-        """Put ``blocks`` in the scene (at rest), park every other body."""
-        m, d = self.model, self.data
-        need = {s: sum(b.shape == s for b in blocks) for s in SHAPES}
-        for s in SHAPES:
-            if need[s] > len(self.slots[s]):
-                raise UserError(f"{need[s]} blocks of shape {s} but this World holds {len(self.slots[s])}: "
-                                f"make it with World(capacity=...) or World.from_blocks")
-        mujoco.mj_resetData(m, d)
-        self.active, self.shape_of = [], []
-        used = {s: 0 for s in SHAPES}
-        for b in blocks:
-            body = self.slots[b.shape][used[b.shape]]
-            used[b.shape] += 1
-            self.active.append(body)
-            self.shape_of.append(b.shape)
-        for s in SHAPES:
-            for body in self.slots[s][used[s]:]:
-                self._park(body)
-        for i, b in enumerate(blocks):
-            self.set_block(i, b)
-        mujoco.mj_forward(m, d)
-
-    def _park(self, body: int) -> None:
-        qa, va = self._qadr(body)
-        self.data.qpos[qa:qa + 7] = [3.0 * body, PARK_Y, 0, 1, 0, 0, 0]
-        self.data.qvel[va:va + 6] = 0
-        self.model.body_gravcomp[body] = 1.0
-
-    def set_block(self, i: int, b: Block) -> None:
-        """Move active block ``i`` to ``b``'s pose and colour, at rest."""
-        body = self.active[i]
-        qa, va = self._qadr(body)
-        self.data.qpos[qa:qa + 3] = b.pos
-        self.data.qpos[qa + 3:qa + 7] = b.quat / np.linalg.norm(b.quat)
-        self.data.qvel[va:va + 6] = 0
-        self.model.body_gravcomp[body] = 0.0
-        self.model.mat_rgba[self.model.geom_matid[self.model.body_geomadr[body]]] = [*b.rgb, 1.0]
-
-    def blocks(self) -> list[Block]:
-        """The ground-truth state of every active block, in the order given to ``reset``."""
-        out = []
-        for body, s in zip(self.active, self.shape_of):
-            qa, _ = self._qadr(body)
-            rgb = self.model.mat_rgba[self.model.geom_matid[self.model.body_geomadr[body]]][:3]
-            out.append(Block(s, self.data.qpos[qa:qa + 3].copy(), self.data.qpos[qa + 3:qa + 7].copy(), rgb.copy()))
-        return out
-
-    def speeds(self) -> np.ndarray:
-        """Largest |qvel| component of each active block."""
-        return np.array([np.abs(self.data.qvel[self._qadr(b)[1]:self._qadr(b)[1] + 6]).max() for b in self.active])
-
-    # -- physics ----------------------------------------------------------------------------
-    def hold(self, i: int) -> None:
-        """Hold active block ``i`` in mid-air: zero velocity and gravity compensated, so it stays
-        exactly where it is (the scene is built so that nothing touches it)."""
-        body = self.active[i]
-        self.data.qvel[self._qadr(body)[1]:][:6] = 0
-        self.model.body_gravcomp[body] = 1.0
-
-    def release(self, i: int) -> None:
-        """Let go of active block ``i``: gravity acts on it again."""
-        self.model.body_gravcomp[self.active[i]] = 0.0
-
-    def step(self, n: int = 1) -> None:
-        """Simulate ``n`` physics steps of 0.002 s."""
-        mujoco.mj_step(self.model, self.data, nstep=n)
-
-    def settle(self, max_steps: int = 1000, tol: float = STEADY_TOL, patience: int = STEADY_PATIENCE,
-               every: int = 10) -> int:
-        """Step until every block's speed stays below ``tol`` for ``patience`` steps (checked every
-        ``every`` steps), or ``max_steps``.  Returns the number of steps taken."""
-        dofs = np.concatenate([np.arange(6) + self._qadr(b)[1] for b in self.active])
-        calm, t = 0, 0
-        while t < max_steps:
-            n = min(every, max_steps - t)
-            self.step(n)
-            t += n
-            calm = calm + n if np.abs(self.data.qvel[dofs]).max() < tol else 0
-            if calm >= patience:
-                break
-        return t
-
-    def overlaps(self, i: int, margin: float = 0.0) -> bool:
-        """Does active block ``i`` penetrate anything (floor, walls, another block)?"""
-        mujoco.mj_forward(self.model, self.data)
-        geom = self.model.body_geomadr[self.active[i]]
-        for c in self.data.contact[:self.data.ncon]:
-            if geom in (c.geom1, c.geom2) and c.dist < -margin:
-                return True
-        return False
-
-    # -- rendering --------------------------------------------------------------------------
-    def _render128(self, segmentation: bool) -> np.ndarray:
-        if self.renderer is None:
-            self.renderer = mujoco.Renderer(self.model, RENDER, RENDER)
-            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.shadows
-        r = self.renderer
-        if segmentation:
-            r.enable_segmentation_rendering()
-        else:
-            r.disable_segmentation_rendering()
-        r.update_scene(self.data, camera="cam", scene_option=self.opt)
-        return r.render()[::-1]  # the camera's up is world -z: flip so +z is up in the image
-
-    def render(self) -> np.ndarray:
-        """RGB, uint8 (64, 64, 3): rendered at 128 and downsampled."""
-        return np.clip(np.round(downsample2(self._render128(False))), 0, 255).astype(np.uint8)
-
-    def masks(self) -> np.ndarray:
-        """Visible (occlusion-aware) mask of each active block, bool (N, 64, 64)."""
-        seg = self._render128(True)[..., 0]  # geom id per pixel, -1 for background
-        geoms = self.model.body_geomadr[self.active]
-        full = (seg[None] == geoms[:, None, None]).astype(np.float32)  # (N, 128, 128)
-        return downsample2(full.transpose(1, 2, 0)).transpose(2, 0, 1) > 0
-
-    def close(self) -> None:
-        if self.renderer is not None:
-            self.renderer.close()
-            self.renderer = None
-
-
-def segments(img: np.ndarray, masks: np.ndarray) -> np.ndarray:
-    """S = {s_k}: the image masked to each object, uint8 (N, 64, 64, 3), black elsewhere."""
-    return img[None] * masks[..., None]
-
-
-def render_segment(world: World, block: Block) -> tuple[np.ndarray, np.ndarray]:
-    """Algorithm 1, line 7: observe an action as a segment.  ``world`` must be empty but for room
-    for one ``block.shape``; the block is held at its pose alone in the scene.  Returns
-    (segment uint8 (64, 64, 3), mask bool (64, 64))."""
-    world.reset([block])
-    mask = world.masks()[0]
-    return segments(world.render(), mask[None])[0], mask
-
-
-# ----------------------------------------------------------------------------------------------
-# Sampling a training pair
-# ----------------------------------------------------------------------------------------------
-def random_rgb(rng: np.random.Generator) -> np.ndarray:
-    return np.array(colorsys.hsv_to_rgb(rng.uniform(0, 1), rng.uniform(0.5, 1), rng.uniform(0.5, 1)))
-
-
-def random_yaw(shape: str, rng: np.random.Generator) -> np.ndarray:
-    return yaw_quat(0.0 if shape == "horizontal_rectangle" else rng.uniform(0, np.pi))
-
-
-def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4) -> dict:
-    """Sample one (I0, I1) pair; ``world`` needs capacity for K blocks of every shape.
-    Returns unpadded arrays (N = number of blocks, held block first) and a few counters."""
-    n_rest = int(rng.integers(1, max_resting + 1))
-    shapes = [SHAPES[i] for i in rng.integers(0, 3, n_rest + 1)]  # shapes[0] is the held block
-    rest = [Block(s, [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0), float(z)], random_yaw(s, rng), random_rgb(rng))
-            for z, s in enumerate(shapes[1:])]
-    held = Block(shapes[0], [0, PARK_Y, 20.0], random_yaw(shapes[0], rng), random_rgb(rng))
-    world.reset([held] + rest)
-    world.hold(0)  # the held block waits out of view while the platform settles
-    steps_rest = world.settle(max_steps=2000)
-    settled = world.blocks()
-    for tries in range(1, 101):
-        if rng.random() < 0.5:  # above an existing block
-            b = settled[1 + int(rng.integers(n_rest))]
-            # differs from the original (z = b.z + U(0.4, 0.8), which always overlaps and is resampled):
-            # the 0.4-0.8 gap is measured from b's centre to the held block's bottom face plus 0.4.
-            pos = [b.pos[0], b.pos[1], b.pos[2] + 0.8 + rng.uniform(0.0, 0.4)]
-        else:
-            pos = [rng.uniform(-1.75, 1.75), rng.uniform(-0.5, 0), rng.uniform(0, 3)]
-        held.pos = np.array(pos)
-        world.set_block(0, held)
-        world.hold(0)
-        if not world.overlaps(0):
-            break
-    I0, M0, S0 = world.render(), world.masks(), world.blocks()
-    world.release(0)
-    steps_drop = world.settle(max_steps=1000)
-    I1, M1, S1 = world.render(), world.masks(), world.blocks()
-    return dict(I0=I0, I1=I1, M0=M0, M1=M1, S0=S0, S1=S1, steps=steps_rest + steps_drop, tries=tries)
-
-
-def pad_pair(p: dict) -> dict:
-    """Pad one ``sample_pair`` result to K objects: the arrays stored in a shard."""
-    n = len(p["S0"])
-    out = {"I0": p["I0"], "I1": p["I1"], "valid": np.arange(K) < n,
-           "M0": np.zeros((K, IMG, IMG), bool), "M1": np.zeros((K, IMG, IMG), bool),
-           "shape": np.full(K, -1, np.int8), "rgb": np.zeros((K, 3), np.float32)}
-    out["M0"][:n], out["M1"][:n] = p["M0"], p["M1"]
-    for t in "01":
-        out["pos" + t], out["quat" + t] = np.zeros((K, 3), np.float32), np.zeros((K, 4), np.float32)
-        for k, b in enumerate(p["S" + t]):
-            out["pos" + t][k], out["quat" + t][k] = b.pos, b.quat
-    for k, b in enumerate(p["S0"]):
-        out["shape"][k], out["rgb"][k] = SHAPES.index(b.shape), b.rgb
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# Dataset: shards on disk, generation with workers, resume, loading
-# ----------------------------------------------------------------------------------------------
-@dataclass
-class DataConfig:
-    """Generate (I0, I1) training pairs of the block world."""
-    n: int = 2000
-    "number of pairs"
-    out: str = "data/train"
-    "output folder (shards + config.json); an interrupted run resumes here"
-    seed: int = 0
-    "pair i is sampled from numpy Generator([seed, i]): data depends on the seed only"
-    workers: int = 2
-    "processes (one MuJoCo world and GL context each)"
-    shard: int = 500
-    "pairs per shard file"
-    shadows: bool = False
-    "render shadow maps (the goal images have them; ~2x slower per frame here, see README)"
-    compare_goals: str = ""
-    "instead of generating: re-render every goal set under this folder and compare with its png/masks"
-    figure: str = "results/compare_goals.png"
-    "with --compare-goals: where the original | ours picture goes"
-
-
-DATA_PRESETS = {"tiny": dict(n=1024, out="data/tiny", shard=256), "paper": dict(n=60000, out="data/train")}
-_STORED = ("n", "seed", "shard", "shadows")  # config fields that define the data
-
-
-def _gen_shard(args) -> tuple[int, float, int]:
-    cfg, idx, path = args
-    world = _worker_world(cfg.shadows)
-    lo, hi = idx * cfg.shard, min((idx + 1) * cfg.shard, cfg.n)
-    pairs, steps = [], 0
-    for i in range(lo, hi):
-        p = sample_pair(world, np.random.default_rng([cfg.seed, i]))
-        steps += p["steps"]
-        pairs.append(pad_pair(p))
-    arrays = {k: np.stack([p[k] for p in pairs]) for k in pairs[0]}
-    arrays["M0"] = np.packbits(arrays["M0"], axis=-1)  # (S, K, 64, 8): masks stored as bits
-    arrays["M1"] = np.packbits(arrays["M1"], axis=-1)
-    atomic_write(path, lambda p: np.savez(open(p, "wb"), **arrays))
-    return idx, hi - lo, steps
-
-
-_WORLD = None
-
-
-def _worker_world(shadows: bool) -> World:
-    global _WORLD
-    if _WORLD is None or _WORLD.shadows != shadows:
-        _WORLD = World(K, shadows=shadows)
-    return _WORLD
-
-
-def shard_paths(cfg: DataConfig) -> list[Path]:
-    return [Path(cfg.out) / f"shard_{i:05d}.npz" for i in range((cfg.n + cfg.shard - 1) // cfg.shard)]
-
-
-def generate(cfg: DataConfig) -> None:
-    """Write ``cfg.n`` pairs as shards under ``cfg.out``; skips shards already there (resume)."""
-    if cfg.n <= 0:
-        raise UserError(f"--n must be a positive number of pairs, got {cfg.n}")
-    if cfg.shard <= 0 or cfg.workers <= 0:
-        raise UserError("--shard and --workers must be positive")
-    out = Path(cfg.out)
-    meta = {k: getattr(cfg, k) for k in _STORED}
-    if (out / "config.json").exists():
-        old = json.loads((out / "config.json").read_text())
-        if {k: old.get(k) for k in _STORED} != meta:
-            raise UserError(f"{out} holds another dataset ({ {k: old.get(k) for k in _STORED} }); "
-                            f"use another --out, or delete {out} to regenerate")
-    elif out.exists() and any(out.glob("shard_*.npz")):
-        raise UserError(f"{out} has shards but no config.json: use another --out or delete it")
-    write_json(out / "config.json", meta)
-    todo = [(cfg, i, p) for i, p in enumerate(shard_paths(cfg)) if not p.exists()]
-    done = cfg.n - sum(min(cfg.shard, cfg.n - i * cfg.shard) for _, i, _ in todo)
-    if done:
-        print(f"resuming: {done} of {cfg.n} pairs already in {out}")
-    prog = Progress(cfg.n, start=done, unit="pairs", name="pairs")
-    t0, steps = time.time(), 0
-    if cfg.workers == 1:
-        results = map(_gen_shard, todo)
-    else:
-        import multiprocessing as mp
-        pool = mp.get_context("spawn").Pool(cfg.workers)
-        results = pool.imap_unordered(_gen_shard, todo)
-    for _, n, s in results:
-        done, steps = done + n, steps + s
-        prog.update(done, force=done == cfg.n, shards=f"{len(list(out.glob('shard_*.npz')))}/{len(shard_paths(cfg))}")
-    if cfg.workers > 1:
-        pool.close()
-    dt = time.time() - t0
-    if todo:
-        n_new = sum(min(cfg.shard, cfg.n - i * cfg.shard) for _, i, _ in todo)
-        print(f"generated {n_new} pairs in {dt:.1f}s: {n_new / dt:.1f} pairs/s with {cfg.workers} workers, "
-              f"{steps / n_new:.0f} physics steps per pair")
-    write_png(out / "samples.png", sample_figure(load_shard(shard_paths(cfg)[0])))
-    print(f"wrote {out / 'samples.png'} (I0 | its masks | I1 | its masks)")
-    print(f"dataset {out}  pairs {cfg.n}  shards {len(shard_paths(cfg))}")
-
-
-def sample_figure(d: dict, n: int = 4) -> np.ndarray:
-    """Rows of I0 | its K masks | I1 | its K masks, for the first ``n`` pairs (held block first)."""
-    grey = lambda m: np.repeat(m[..., None].astype(np.uint8) * 255, 3, -1)
-    return image_grid([[d["I0"][i]] + [grey(m) for m in d["M0"][i]] + [d["I1"][i]] + [grey(m) for m in d["M1"][i]]
-                       for i in range(min(n, len(d["I0"])))])
-
-
-def load_dataset(folder) -> dict[str, np.ndarray]:
-    """All shards of a dataset folder as numpy arrays (masks unpacked to bool (P, K, 64, 64))."""
-    folder = Path(folder)
-    if not (folder / "config.json").exists():
-        raise UserError(f"no dataset at {folder} (no config.json): make one with "
-                        f"`python data.py --out {folder}` (or --tiny)")
-    cfg = json.loads((folder / "config.json").read_text())
-    paths = shard_paths(DataConfig(n=cfg["n"], shard=cfg["shard"], out=str(folder)))
-    missing = [p.name for p in paths if not p.exists()]
-    if missing:
-        raise UserError(f"{folder} is incomplete ({len(missing)} of {len(paths)} shards missing): "
-                        f"rerun `python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to finish it")
-    parts = []
-    for p in paths:
-        try:
-            parts.append(load_shard(p))
-        except Exception as e:  # zipfile / pickle / value errors all mean the same to a user
-            raise UserError(f"corrupt shard {p} ({type(e).__name__}): delete it and rerun "
-                            f"`python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to remake it")
-    return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
-
-
-def load_shard(path) -> dict[str, np.ndarray]:
-    """One shard's arrays, masks unpacked to bool (P, K, 64, 64)."""
-    with np.load(path) as z:
-        out = {k: z[k] for k in z.files}
-    for m in ("M0", "M1"):
-        out[m] = np.unpackbits(out[m], axis=-1, count=IMG).astype(bool)
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# Goals: the public goal towers, and checking that our world renders them as the authors did
-# ----------------------------------------------------------------------------------------------
-def goal_sets(folder) -> list[Path]:
-    """``folder`` itself if it holds goals.json, else its sub-folders that do."""
-    folder = Path(folder)
-    if (folder / "goals.json").exists():
-        return [folder]
-    sets = sorted(p.parent for p in folder.glob("*/goals.json"))
-    if not sets:
-        raise UserError(f"no goals.json in {folder} or its sub-folders: point at a goal set such as goals/pyramid")
-    return sets
-
-
-def load_goals(set_dir) -> list[dict]:
-    """A goal set as a list of {id, blocks: [Block], image: uint8 or None, masks: bool or None}."""
-    set_dir = Path(set_dir)
-    path = set_dir / "goals.json"
-    if not path.exists():
-        raise UserError(f"{set_dir} has no goals.json: point at a goal set such as goals/pyramid")
-    try:
-        meta = json.loads(path.read_text())
-        masks = np.load(set_dir / "masks.npz") if (set_dir / "masks.npz").exists() else None
-        goals = []
-        for g in meta["goals"]:
-            try:
-                blocks = [Block(b["shape"], b["pos"], b["quat"], b["rgb"]) for b in g["blocks"]]
-            except UserError as e:
-                raise UserError(f"{path}, goal {g.get('id')}: {e}")
-            img = set_dir / g.get("image", f"{g['id']}.png")
-            goals.append({"id": g["id"], "blocks": blocks,
-                          "image": read_png(img)[..., :3] if img.exists() else None,
-                          "masks": masks[str(g["id"])] if masks is not None and str(g["id"]) in masks else None})
-    except (KeyError, TypeError, ValueError) as e:
-        raise UserError(f"malformed goal file {path} ({type(e).__name__}: {e}); each goal needs "
-                        f"id and blocks with shape, pos, quat, rgb")
-    return goals
-
-
-def compare_goals(folder, figure: str, shadows: bool = True) -> tuple[float, float]:
-    """Re-render every goal from its json state and compare with its png and masks."""
-    ious, maes, rows, n = [], [], [], 0
-    for set_dir in goal_sets(folder):
-        goals = load_goals(set_dir)
-        cap = {s: max(sum(b.shape == s for b in g["blocks"]) for g in goals) for s in SHAPES}
-        world = World(cap, shadows=shadows)
-        s_iou, s_mae = [], []
-        for g in goals:
-            world.reset(g["blocks"])
-            img, m = world.render(), world.masks()
-            if g["image"] is not None:
-                s_mae.append(np.abs(img.astype(float) - g["image"]).mean())
-            if g["masks"] is not None:
-                inter = (m & g["masks"]).sum((1, 2))
-                union = (m | g["masks"]).sum((1, 2))
-                s_iou.extend((inter / np.maximum(union, 1))[union > 0])
-            if len(rows) < 12 and any(g is h for h in goals[:2]):  # the first two goals of each set
-                rows.append([g["image"] if g["image"] is not None else img * 0, img])
-        world.close()
-        n += len(goals)
-        ious += s_iou
-        maes += s_mae
-        print(f"set {set_dir.name:26s} goals {len(goals):3d}  mask_iou {np.mean(s_iou):.4f}  pixel_mae {np.mean(s_mae):.3f}")
-    if figure:
-        pairs = [np.concatenate(r, 1) for r in rows]
-        write_png(figure, image_grid([pairs[i:i + 3] for i in range(0, len(pairs), 3)]))
-        print(f"wrote {figure} (original | ours)")
-    print(f"goals {n}  mask_iou {np.mean(ious):.4f}  pixel_mae {np.mean(maes):.3f}")
-    return float(np.mean(ious)), float(np.mean(maes))
-
-
-def main(argv=None):
-    cfg = cli(DataConfig, DATA_PRESETS, argv, description=__doc__.split("\n")[0])
-    if cfg.compare_goals:
-        compare_goals(cfg.compare_goals, cfg.figure)
-    else:
-        generate(cfg)
 
 
 if __name__ == "__main__":

@@ -604,8 +604,6 @@ class Episode:
         img, masks = goal_views(self.goal, self.cfg)
         if self.method == "oracle-pixels":  # N copies of the whole goal image: one is used up per step
             return images(img)[None].expand(len(masks), -1, -1, -1)  # (N, 3, 64, 64)
-        if self.method == "oracle-objects":
-            return images(data.segments(img, masks))  # (N, 3, 64, 64)
         return to_segments(img, masks)  # (N, 3, 64, 64)
 
     # -- the functions of Algorithm 1 -----------------------------------------------------------------
@@ -636,7 +634,7 @@ class Episode:
                     drop(self.sim, self.placed, action_block(a), self.cfg.settle_steps)
                     img = self.sim.render()
                     if self.method == "oracle-objects":
-                        img = data.segments(img, self.sim.masks()[-1:])[0]  # the new block's segment
+                        img = img * self.sim.masks()[-1][..., None]  # the new block's segment
                     out.append(img)
                 return images(np.stack(out))  # (M, 3, 64, 64)
         with TIMERS("render", len(actions)):
