@@ -563,7 +563,8 @@ def run(n: int, reference: bool = False, file: str | None = None) -> tuple[bool,
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="Check a course assignment (see assignments/README.md).")
+    p = argparse.ArgumentParser(prog="python -m assignments.check",
+                                description="Check a course assignment (see assignments/README.md).")
     p.add_argument("n", nargs="?", default="all", help="exercise number 1-6, or all (default)")
     p.add_argument("--reference", action="store_true", help="check the project's own code instead of your file")
     p.add_argument("--file", default=None, help="check this file instead of assignments/exN_*.py")

@@ -94,7 +94,8 @@ def table(rows: dict[str, dict]) -> str:
 
 
 def main(argv=None) -> str:
-    p = argparse.ArgumentParser(description="Exercise 6: train --tiny with and without physics, print the table.")
+    p = argparse.ArgumentParser(prog="python -m assignments.ex6_ablation",
+                                description="Exercise 6: train --tiny with and without physics, print the table.")
     p.add_argument("--variants", default="physics,nophysics", help=f"comma-separated, of {', '.join(VARIANTS)}")
     p.add_argument("--minutes", type=float, default=3.5, help="training budget per variant (0 = none: use --steps)")
     p.add_argument("--steps", type=int, default=0, help="step cap per variant (0 = the tiny preset's 6000)")
