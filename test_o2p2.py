@@ -12,6 +12,8 @@ import pytest
 import torch
 
 import data
+import experiments
+import perceive
 import plan
 import train
 from data import Block, UserError, World
@@ -97,6 +99,28 @@ def test_same_seed_same_data_whatever_the_workers(tmp_path):
         np.testing.assert_array_equal(da[k], db[k], err_msg=k)
     assert not np.array_equal(da["I0"][0], da["I0"][1])
     assert da["valid"].sum(1).min() >= 2  # a held block and at least one resting block
+    c = tmp_path / "c"  # a small job with the default shard size: cut into one shard per worker, same data
+    data.generate(data.DataConfig(n=6, out=str(c), workers=2, seed=3))
+    assert json.loads((c / "config.json").read_text())["shard"] == 3 and len(list(c.glob("shard_*.npz"))) == 2
+    dc = data.load_dataset(c)
+    for k in da:
+        np.testing.assert_array_equal(da[k], dc[k], err_msg=k)
+
+
+def test_drop_builds_a_tower_and_lifts_a_block_out_of_another():
+    w = data.scene_world(3)
+    base = Block("horizontal_rectangle", [0.0, -0.2, -0.1], rgb=[1, 0, 0])
+    placed = w.drop([], base)
+    cube = Block("cube", [0.3, -0.2, -0.1], rgb=[0, 1, 0])  # released inside the rectangle: raised until free
+    placed2 = w.drop(placed, cube)
+    assert cube.pos[2] == -0.1 and len(placed) == 1  # the inputs are left alone
+    lower, upper = placed2
+    assert [b.shape for b in placed2] == ["horizontal_rectangle", "cube"]
+    assert abs(lower.pos[2] + 0.1) < 0.01 and abs(bottom_z(upper) - (lower.pos[2] + 0.4)) < 0.01  # on top of it
+    assert abs(upper.pos[0] - 0.3) < 0.05  # raised straight up, not pushed sideways
+    placed3 = w.drop(placed2, Block("tetrahedron", [0.3, -0.2, 1.2], rgb=[0, 0, 1]))  # dropped from above
+    assert abs(bottom_z(placed3[2]) - (upper.pos[2] + 0.4)) < 0.02 and max(w.speeds()) < 0.05
+    assert all(np.abs(a.pos - b.pos).max() < 0.01 for a, b in zip(placed3, placed2))  # nothing below moved
 
 
 def test_generation_resumes_and_rejects_bad_input(tmp_path):
@@ -311,19 +335,44 @@ def test_algorithm1_with_stubs_picks_the_argmin_and_removes_the_goal():
     assert steps[0]["d"] == pytest.approx(np.hypot(0.2, 0.1))
 
 
+def test_algorithm1_hooks_embed_and_extra_cost():
+    S_goal = torch.tensor([[0.0, 0.0], [5.0, 5.0]])
+    candidates = np.array([[0, 0.1, 0.0, 0, 0, 0, 0, 0], [0, 5.0, 5.3, 0, 0, 0, 0, 0], [1, 5.0, 5.0, 0, 0, 0, 0, 0]])
+    seen = []
+
+    def extra_cost(a, o_m, o_bar, goal_index):  # forbid shape 1, and record what the hook is given
+        seen.append((o_m.shape, o_bar.shape, goal_index.tolist()))
+        return torch.as_tensor(a[:, 0] * 100.0)
+
+    def never(a):
+        raise AssertionError("observe must not be called when embed is given")
+
+    steps = plan.algorithm1(
+        S_goal, percept=lambda S: S, physics_new=lambda O: O[:, 0] + 0.0, observe=never,
+        segment_placed=lambda: torch.zeros(0, 2), execute=lambda a: None, search=lambda cost: cost(candidates),
+        embed=lambda a: torch.as_tensor(a[:, None, 1:3], dtype=torch.float32), extra_cost=extra_cost)
+    assert [s["goal_object"] for s in steps] == [0, 1]  # 0.1 from goal 0 first; then candidate 1, not the exact 2
+    assert steps[1]["action"][0] == 0 and steps[1]["d"] == pytest.approx(0.3)
+    assert steps[0]["d_all"][2] == pytest.approx(100.0)  # the extra cost is in what line 14 and CEM see
+    assert seen[0] == ((3, 2), (3, 2), [0, 1, 1]) and seen[1][2] == [1, 1, 1]  # rows of the original O_goal
+
+
 # -- line 6 and the learned model ------------------------------------------------------------------
 def test_fast_segments_equal_data_render_segment():
-    r = plan.ActionRenderer(fast=True)
-    assert r.fast
+    r = plan.ActionRenderer()
     lo, hi = plan.action_ranges(plan.PlanConfig())
     A = plan.ActionDist(lo, hi).sample(np.random.default_rng(3), 40)
     A[:3, 1] = [-2.9, 2.9, 0.0]  # partly out of view / at the edge
     A[2, 3] = 3.4
-    seg, mask = r(A)
+    A[3, 5:] = 0.02  # a dark block: data.render_segment's own path
     ref = data.World({s: 1 for s in data.SHAPES})
-    for a, s, m in zip(A, seg, mask):
+    S = r(A)  # the model's input form, (M, 3, 64, 64)
+    for a, s_m in zip(A, S):
+        s, m = r.segment(plan.action_block(a))
         s_ref, m_ref = data.render_segment(ref, plan.action_block(a))
         assert (m == m_ref).all() and (s == s_ref).all()
+        assert torch.equal(s_m, perceive.segments(s_ref, m_ref[None])[0])
+    assert 0 < (S.sum(1) > 0).float().mean() < 0.5  # blocks seen, the rest black
     r.close()
     ref.close()
 
@@ -337,7 +386,7 @@ def _tiny_model():
 def test_fast_physics_row_equals_the_full_module():
     model = _tiny_model()
     O = torch.randn(7, 4, 16)
-    fast = plan.Learned(model, fast_physics=True).physics_new(O)
+    fast = plan.Learned(model).physics_new(O)
     with torch.no_grad():
         full = model.physics(O, None)[:, 0]
     assert fast.shape == (7, 16) and torch.allclose(fast, full, atol=1e-5)
@@ -350,8 +399,10 @@ def test_learned_method_runs_end_to_end_on_one_goal():
     cfg = plan.PlanConfig(iters=2, samples=16)
     ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(_tiny_model()), plan.ActionRenderer())
     steps = ep.run()
-    assert len(steps) == 2 and len(ep.placed) == 2 and sorted(s["goal_object"] for s in steps) == [0, 1]
-    assert all(len(s["samples"]) == 32 for s in steps)
+    assert len(steps) == 2 and len(ep.placed) == 2 and all(len(s["samples"]) == 32 for s in steps)
+    for s in steps:  # line 14: the executed action is the sample of least cost
+        assert s["d"] == s["d_all"].min() and (s["action"] == s["samples"][s["d_all"].argmin()]).all()
+    assert [b.shape for b in ep.placed] == [data.SHAPES[int(s["action"][0])] for s in steps]  # line 15
 
 
 def test_diagnose_scores_every_step_of_the_true_build(tmp_path):
@@ -359,11 +410,11 @@ def test_diagnose_scores_every_step_of_the_true_build(tmp_path):
     train.export_weights(_tiny_model(), train.TrainConfig(D=16, percept_width=4, physics_hidden=32, render_width=4), ckpt)
     cfg = plan.PlanConfig(checkpoint=str(ckpt), goals=str(GOALS / "bridge"), limit=1, iters=1, samples=8,
                           out=str(tmp_path / "diag"))
-    blame = plan.diagnose(cfg)
+    blame = experiments.diagnose(cfg)
     steps = json.loads((tmp_path / "diag/diagnose.json").read_text())["steps"]
     assert len(steps) == 5 and [s["step"] for s in steps] == [0, 1, 2, 3, 4]  # one per goal block, bottom up
-    assert steps[-1]["perception_ok"] and steps[-1]["physics_ok"]  # one goal object left: it is the nearest
-    assert all(0 <= v <= 1 for v in blame.values())
+    assert all(s["d_true"] > 0 for s in steps)  # our render of a true action is not the goal png's pixels
+    assert all(0 <= v <= 1 for v in blame.values()) and blame["perception"] + blame["physics"] <= 1
 
 
 # -- the oracle builds a one-block goal -------------------------------------------------------------
@@ -406,16 +457,20 @@ def test_main_guard_prints_one_line(capsys):
     assert err.startswith("error: unknown method 'magic'") and "\n" not in err
 
 
-def test_cli_presets():
-    assert plan.main.__module__ == "plan"
-    cfg = data.cli(plan.PlanConfig, plan.PRESETS, ["--paper"])
-    assert (cfg.iters, cfg.samples, cfg.elite_frac) == (5, 1000, 0.1)
-    cfg = data.cli(plan.PlanConfig, plan.PRESETS, ["--tiny", "--samples", "7"])
-    assert (cfg.iters, cfg.samples) == (2, 7)
+def test_cli_presets_and_modes():
+    cfg = plan.parse(["--paper"])
+    assert (cfg.iters, cfg.samples, cfg.elite_frac, cfg.mode) == (5, 1000, 0.1, "build")
+    cfg = plan.parse(["--tiny", "--samples", "7", "--diagnose"])
+    assert (cfg.iters, cfg.samples, cfg.mode) == (2, 7, "diagnose")
+    assert plan.parse(["--random-goals", "3"]).goals == "random:3"
+    with pytest.raises(UserError, match="--mode must be one of"):
+        plan.parse(["--mode", "dance"])
+    with pytest.raises(UserError, match="unknown method 'magic'"):
+        plan.parse(["--table", "--table-methods", "ours,magic"])
 
 
 def test_random_goal_is_stable():
-    g = plan.random_goal(np.random.default_rng(0), 3)
+    g = data.random_goal(np.random.default_rng(0), 3)
     assert len(g["blocks"]) == 3 and g["image"].shape == (64, 64, 3) and g["masks"].shape == (3, 64, 64)
     w = data.World.from_blocks(g["blocks"])
     w.settle(500)
@@ -423,8 +478,8 @@ def test_random_goal_is_stable():
 
 
 def test_random_goals_save_and_load_as_a_set(tmp_path):
-    goals = [{**plan.random_goal(np.random.default_rng(1), 2), "id": 0}]
-    plan.save_goal_set(goals, tmp_path / "mine")
+    goals = [{**data.random_goal(np.random.default_rng(1), 2), "id": 0}]
+    data.save_goal_set(goals, tmp_path / "mine")
     back = data.load_goals(tmp_path / "mine")
     assert len(back) == 1 and [b.shape for b in back[0]["blocks"]] == [b.shape for b in goals[0]["blocks"]]
     assert (back[0]["image"] == goals[0]["image"]).all() and (back[0]["masks"] == goals[0]["masks"]).all()
