@@ -64,6 +64,7 @@ import struct
 import sys
 import time
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -178,6 +179,39 @@ def downsample2(x: np.ndarray) -> np.ndarray:
         return np.moveaxis(out, 0, axis)
 
     return along(along(x, 0), 1)
+
+
+def _window_rows(x: np.ndarray, j0: int, j1: int) -> np.ndarray:
+    """Rows j0..j1 of ``downsample2`` along axis 0, computed from the 2(j1-j0)+4 input rows
+    they need, with the same float32 operations (so bit-identical)."""
+    n = x.shape[0]
+    lo, hi = 2 * j0 - 1, 2 * j1 + 3  # input rows 2j-1 .. 2j+2 for each output row j
+    p = x[max(lo, 0):min(hi, n)]
+    if lo < 0 or hi > n:
+        p = np.concatenate([np.zeros((max(-lo, 0),) + x.shape[1:], np.float32), p,
+                            np.zeros((max(hi - n, 0),) + x.shape[1:], np.float32)])
+    out = p[0:-2:2] * 1 + p[1:-1:2] * 3 + p[2::2] * 3 + p[3::2] * 1
+    w = np.full(out.shape[0], 8.0, np.float32)
+    if j0 == 0:
+        w[0] = 7.0
+    if j1 == n // 2 - 1:
+        w[-1] = 7.0
+    return out / w.reshape((-1,) + (1,) * (out.ndim - 1))
+
+
+def downsample2_window(x: np.ndarray, j0, j1, k0, k1) -> np.ndarray:
+    """``downsample2(x)[j0:j1+1, k0:k1+1]`` for (H, W, ...) float32 ``x``, touching only
+    the inputs it needs.
+
+    >>> x = np.random.default_rng(0).random((8, 8, 3)).astype(np.float32)
+    >>> bool((downsample2_window(x, 1, 3, 0, 2) == downsample2(x)[1:4, 0:3]).all())
+    True
+    """
+    c0 = max(2 * k0 - 1, 0)
+    rows = _window_rows(x[:, c0:min(2 * k1 + 3, x.shape[1])], j0, j1)  # along axis 0 first, as downsample2 does
+    full = np.zeros((rows.shape[0], x.shape[1]) + x.shape[2:], np.float32)  # the columns back in place,
+    full[:, c0:c0 + rows.shape[1]] = rows  # so that _window_rows sees the whole axis
+    return _window_rows(full.swapaxes(0, 1), k0, k1).swapaxes(0, 1)
 
 
 class World:
@@ -739,7 +773,7 @@ def main(argv=None):
 
 # ==============================================================================================
 # Not part of the paper: helpers every script shares (errors, the dataclass -> argparse cli,
-# seeding, progress lines, atomic files, a PNG codec, image grids)
+# seeding, progress lines, timers, atomic files, a PNG codec, image grids)
 # ==============================================================================================
 class UserError(Exception):
     """Bad input from the user: printed as one line, no traceback (see ``main_guard``)."""
@@ -855,6 +889,30 @@ class Progress:
         eta_s = fmt_time(eta) if eta != float("inf") else "?"
         print(f"{self.name} {done:>7d}/{self.total}  {ms}  {r:7.1f} {self.unit}/s  eta {eta_s}", flush=True)
         return True
+
+
+class Timers(dict):
+    """Seconds spent per named part, and how many samples went through it (plan.py's time shares)."""
+
+    def __init__(self):
+        super().__init__()
+        self.n = {}
+
+    @contextmanager
+    def __call__(self, name: str, n: int = 0):
+        t = time.perf_counter()
+        yield
+        self[name] = self.get(name, 0.0) + time.perf_counter() - t
+        self.n[name] = self.n.get(name, 0) + n
+
+    def clear(self):
+        super().clear()
+        self.n.clear()
+
+    def share(self) -> str:
+        total = sum(self.values()) or 1.0
+        return ", ".join(f"{k} {100 * v / total:.0f}%" + (f" ({1e3 * v / self.n[k]:.2f} ms/sample)" if self.n.get(k) else "")
+                         for k, v in sorted(self.items(), key=lambda kv: -kv[1]))
 
 
 def atomic_write(path, write_fn, suffix: str = "") -> None:

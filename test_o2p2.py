@@ -208,27 +208,104 @@ def test_each_module_gets_only_its_own_loss(tiny_data):
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.percept.parameters())
 
 
-def test_a_few_training_steps_lower_the_loss(tiny_data, tmp_path):
-    cfg = train.TrainConfig(data=str(tiny_data), out=str(tmp_path / "run"), heldout=8, D=32, percept_width=4,
-                            physics_hidden=32, render_width=4, batch=8, steps=150, vgg="none", save_every=1e9)
-    torch.manual_seed(0)
-    untrained = train.evaluate(train.O2P2(cfg), train.Pairs(cfg.data), np.arange(40, 48), "cpu")
-    trained = train.train(cfg)
-    assert trained["mse_I0"] < 0.7 * untrained["mse_I0"]
-    assert trained["mse_I1"] < 0.7 * untrained["mse_I1"]
-    run_dir = Path(cfg.out)
-    for f in ("ckpt.pt", "config.json", "metrics.json", "grid.png", "loss.png", "metrics.jsonl"):
-        assert (run_dir / f).exists(), f
-    model = train.load_model(run_dir / "ckpt.pt")
-    assert model.percept.D == 32
+def tiny_cfg(**kw) -> "train.TrainConfig":
+    return train.TrainConfig(**{**dict(D=32, percept_width=4, physics_hidden=32, render_width=4, vgg="none"), **kw})
 
-    # resuming continues from the saved step; another config's checkpoint is refused
-    torch.save(vgg_state_dict(), tmp_path / "vgg.pth")  # the perceptual loss path, on made-up weights
-    cfg2 = train.TrainConfig(**{**cfg.__dict__, "steps": 152, "vgg": str(tmp_path / "vgg.pth")})
-    train.train(cfg2)
-    assert torch.load(run_dir / "ckpt.pt", weights_only=True)["step"] == 152
+
+def test_the_model_can_fit_four_pairs(tiny_data):
+    """Overfitting 4 pairs must reach a low absolute error: a model stuck at the mean colour fails."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg(lr=3e-3, clip=0.0, batch=4)
+    model, pairs = train.O2P2(cfg), train.Pairs(str(tiny_data))
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    b = pairs.batch(np.arange(4), "cpu")
+    mean_colour = float(((b["I1"] - b["I1"].mean((0, 2, 3), keepdim=True)) ** 2).mean())
+    for _ in range(300):
+        res = train.train_step(model, opt, b, None, 1.0, cfg, torch.device("cpu"), "fp32")
+    assert res["l2_I0"] < 0.3 * mean_colour and res["l2_I1"] < 0.3 * mean_colour, (res, mean_colour)
+
+
+def test_bf16_step_matches_fp32_step(tiny_data):
+    cfg = tiny_cfg(batch=4)
+    b = train.Pairs(str(tiny_data)).batch(np.arange(4), "cpu")
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        torch.manual_seed(0)  # the same weights for both
+        model = train.O2P2(cfg)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        losses[precision] = train.train_step(model, opt, b, None, 1.0, cfg, torch.device("cpu"), precision)
+        assert all(p.dtype == torch.float32 for p in model.parameters())  # master weights stay fp32
+    for k in ("l2_I0", "l2_I1"):  # bf16 keeps 8 bits of mantissa: about 1% on a mean of squares
+        assert abs(losses["bf16"][k] - losses["fp32"][k]) < 0.02 * losses["fp32"][k], (k, losses)
+
+
+def test_precision_falls_back_with_one_line(monkeypatch, capsys):
+    monkeypatch.setattr(train, "fast_bf16", lambda device: (False, "CPU lacks AMX/AVX-512 bf16 units"))
+    assert train.choose_precision("bf16", torch.device("cpu")) == "fp32"
+    assert "falling back to fp32" in capsys.readouterr().out
+    assert train.choose_precision("auto", torch.device("cpu")) == "fp32"
+    with pytest.raises(UserError, match="--precision must be"):
+        train.choose_precision("fp8", torch.device("cpu"))
+
+
+def test_probes_on_hand_made_cases(tiny_data, tmp_path):
+    pairs = train.Pairs(str(tiny_data))
+    torch.manual_seed(0)
+    model = train.O2P2(tiny_cfg())
+    for f in (model.physics.f_trans, model.physics.f_interact):  # identity physics: o_bar = o
+        torch.nn.init.zeros_(f[-1].weight), torch.nn.init.zeros_(f[-1].bias)
+    probe = train.evaluate(model, pairs, np.arange(16), "cpu")["probe"]
+    assert abs(probe["held_ratio"] - 1.0) < 1e-4, probe  # physics that does nothing moves nothing
+    pairs.I1, pairs.M1 = pairs.I0, pairs.M0  # nothing moves: then p_k = o_k = o_bar_k for every block
+    probe = train.evaluate(model, pairs, np.arange(16), "cpu")["probe"]
+    assert probe["match_all"] == 1.0 and probe["match_held"] == 1.0, probe
+    assert 0 < probe["colour_err"] < 255
+    no_m1 = tmp_path / "no_m1"  # a dataset without M1: --probe names the problem and the fix
+    no_m1.mkdir()
+    (no_m1 / "config.json").write_text((tiny_data / "config.json").read_text())
+    for p in sorted(tiny_data.glob("shard_*.npz")):
+        with np.load(p) as z:
+            np.savez(no_m1 / p.name, **{k: z[k] for k in z.files if k != "M1"})
+    train.export_weights(model, tiny_cfg(), tmp_path / "w.pt")
+    rc, log = run("train.py", "--probe", str(tmp_path / "w.pt"), "--data", str(no_m1), "--heldout", "8")
+    assert rc == 2 and "has no M1 masks" in log and "Traceback" not in log, log
+    rc, log = run("train.py", "--probe", str(tmp_path / "w.pt"), "--data", str(tiny_data), "--heldout", "8")
+    assert rc == 0 and log.strip().splitlines()[-2].startswith("probe held_ratio 1.000"), log
+
+
+def test_training_run_saves_resumes_inits_and_refuses(tiny_data, tmp_path):
+    cfg = tiny_cfg(data=str(tiny_data), out=str(tmp_path / "run"), heldout=8, batch=8, steps=40, eval_every=20,
+                   warmup=5, save_every=1e9, export=str(tmp_path / "w.pt"))
+    metrics = train.train(cfg)
+    assert set(metrics["probe"]) == {"held_ratio", "match_held", "match_all", "colour_err"}
+    run_dir = Path(cfg.out)
+    for f in ("ckpt.pt", "best.pt", "config.json", "metrics.json", "grid.png", "loss.png", "metrics.jsonl"):
+        assert (run_dir / f).exists(), f
+    saved = json.loads((run_dir / "metrics.json").read_text())
+    assert [e["step"] for e in saved["evals"]] == [20, 40] and saved["best_step"] in (20, 40)
+    assert train.load_model(run_dir / "ckpt.pt").percept.D == 32
+
+    # resuming continues from the saved step, with L_VGG on made-up weights
+    torch.save(vgg_state_dict(), tmp_path / "vgg.pth")
+    train.train(train.TrainConfig(**{**cfg.__dict__, "steps": 42, "vgg": str(tmp_path / "vgg.pth")}))
+    assert torch.load(run_dir / "ckpt.pt", weights_only=True)["step"] == 42
+
+    # --init starts a new run from the exported float16 weights of the best step
+    model = train.O2P2(cfg)
+    train.init_from(model, cfg, str(tmp_path / "w.pt"))
+    best = torch.load(run_dir / "best.pt", weights_only=True)["model"]
+    torch.testing.assert_close(model.state_dict()["render.image.0.weight"], best["render.image.0.weight"].half().float())
+    with pytest.raises(UserError, match="has model config"):
+        train.init_from(train.O2P2(tiny_cfg(D=48)), tiny_cfg(D=48), str(tmp_path / "w.pt"))
+
+    # another config's checkpoint is refused; so is a checkpoint with a model flag this code lacks
     rc, log = run("train.py", "--data", cfg.data, "--out", cfg.out, "--heldout", "8", "--D", "48", "--steps", "1", "--vgg", "none")
     assert rc == 2 and "was trained with" in log and "Traceback" not in log, log
+    ck = torch.load(tmp_path / "w.pt", weights_only=True)
+    ck["model_config"]["slot_attention"] = True
+    torch.save(ck, tmp_path / "future.pt")
+    with pytest.raises(UserError, match="model flags this code lacks"):
+        train.load_model(tmp_path / "future.pt")
 
 
 def test_train_bad_input_is_one_clear_line(tmp_path):
