@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -353,39 +352,6 @@ def cem(cost_fn, dist, rng: np.random.Generator, iters: int = 5, samples: int = 
 # ----------------------------------------------------------------------------------------------
 # Line 6: observe sampled actions as segments
 # ----------------------------------------------------------------------------------------------
-def _window_rows(x: np.ndarray, j0: int, j1: int) -> np.ndarray:
-    """Rows j0..j1 of ``data.downsample2`` along axis 0, computed from the 2(j1-j0)+4 input rows
-    they need, with the same float32 operations (so bit-identical)."""
-    n = x.shape[0]
-    lo, hi = 2 * j0 - 1, 2 * j1 + 3  # input rows 2j-1 .. 2j+2 for each output row j
-    p = x[max(lo, 0):min(hi, n)]
-    if lo < 0 or hi > n:
-        p = np.concatenate([np.zeros((max(-lo, 0),) + x.shape[1:], np.float32), p,
-                            np.zeros((max(hi - n, 0),) + x.shape[1:], np.float32)])
-    out = p[0:-2:2] * 1 + p[1:-1:2] * 3 + p[2::2] * 3 + p[3::2] * 1
-    w = np.full(out.shape[0], 8.0, np.float32)
-    if j0 == 0:
-        w[0] = 7.0
-    if j1 == n // 2 - 1:
-        w[-1] = 7.0
-    return out / w.reshape((-1,) + (1,) * (out.ndim - 1))
-
-
-def _window_downsample(x: np.ndarray, j0, j1, k0, k1) -> np.ndarray:
-    """``data.downsample2(x)[j0:j1+1, k0:k1+1]`` for (H, W, ...) float32 ``x``, touching only
-    the inputs it needs.
-
-    >>> x = np.random.default_rng(0).random((8, 8, 3)).astype(np.float32)
-    >>> bool((_window_downsample(x, 1, 3, 0, 2) == data.downsample2(x)[1:4, 0:3]).all())
-    True
-    """
-    c0 = max(2 * k0 - 1, 0)
-    rows = _window_rows(x[:, c0:min(2 * k1 + 3, x.shape[1])], j0, j1)  # along axis 0 first, as downsample2 does
-    full = np.zeros((rows.shape[0], x.shape[1]) + x.shape[2:], np.float32)  # the columns back in place,
-    full[:, c0:c0 + rows.shape[1]] = rows  # so that _window_rows sees the whole axis
-    return _window_rows(full.swapaxes(0, 1), k0, k1).swapaxes(0, 1)
-
-
 class ActionRenderer:
     """Algorithm 1, line 6, for a batch: each sampled block held alone at its pose, seen as a
     segment (the image masked to the block), exactly as ``data.render_segment`` sees it, in one
@@ -427,9 +393,9 @@ class ActionRenderer:
         k0, k1 = max((b0 - 1) // 2, 0), min(b1 // 2, data.IMG - 1)
         part, m = self.full[a0:a1, b0:b1], m128[a0:a1, b0:b1]
         part[m] = rgb[a0:a1, b0:b1][m]  # the block over the floor, as data.render_segment sees it
-        img = np.clip(np.round(_window_downsample(self.full, j0, j1, k0, k1)), 0, 255).astype(np.uint8)
+        img = np.clip(np.round(data.downsample2_window(self.full, j0, j1, k0, k1)), 0, 255).astype(np.uint8)
         part[...] = self.bg[a0:a1, b0:b1]  # restore the work buffer
-        msk = _window_downsample(m128[..., None].astype(np.float32), j0, j1, k0, k1)[..., 0] > 0
+        msk = data.downsample2_window(m128[..., None].astype(np.float32), j0, j1, k0, k1)[..., 0] > 0
         seg[j0:j1 + 1, k0:k1 + 1] = img * msk[..., None]
         mask[j0:j1 + 1, k0:k1 + 1] = msk
         return seg, mask
@@ -753,33 +719,9 @@ def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary
         print(f"accuracy {100 * n_ok / max(n, 1):.1f}% ({n_ok}/{n})  method {method}  goals {cfg.goals}")
     return summary
 # ==============================================================================================
-# Not part of the paper: timing, and the command line
+# Not part of the paper: the command line
 # ==============================================================================================
-class Timers(dict):
-    """Seconds spent per named part, and how many samples went through it."""
-
-    def __init__(self):
-        super().__init__()
-        self.n = {}
-
-    @contextmanager
-    def __call__(self, name: str, n: int = 0):
-        t = time.perf_counter()
-        yield
-        self[name] = self.get(name, 0.0) + time.perf_counter() - t
-        self.n[name] = self.n.get(name, 0) + n
-
-    def clear(self):
-        super().clear()
-        self.n.clear()
-
-    def share(self) -> str:
-        total = sum(self.values()) or 1.0
-        return ", ".join(f"{k} {100 * v / total:.0f}%" + (f" ({1e3 * v / self.n[k]:.2f} ms/sample)" if self.n.get(k) else "")
-                         for k, v in sorted(self.items(), key=lambda kv: -kv[1]))
-
-
-TIMERS = Timers()
+TIMERS = data.Timers()  # where the seconds of a planned action go
 MODE_FLAGS = {"--table": "table", "--figures": "figures", "--diagnose": "diagnose"}
 
 
