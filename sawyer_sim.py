@@ -1,0 +1,1054 @@
+"""sawyer_sim.py -- a simulated Sawyer arm builds the goal towers from camera images (O2P2,
+Janner et al. ICLR 2019, Section 4.4 "Transfer to Robotic Arm" and appendix "Sawyer results").
+
+    python sawyer_sim.py --eval                 # 25 goals, last line `sawyer built n/25`
+
+We have no robot, so this is its closest honest stand-in: a 7-joint arm with a parallel gripper in
+MuJoCo, standing behind the block world of data.py, that really picks blocks from a supply area and
+places them, watched by a camera whose images differ from the training renders.
+
+The arm (``arm_xml``).  Primitive geoms with Sawyer's link proportions (its URDF: shoulder 0.317 m
+above the base and 0.081 m forward, upper arm 0.40 m, forearm 0.40 m, wrist-to-flange 0.17 m),
+scaled by ``SCALE`` = 4 so that it reaches the block world (whose blocks are 0.8 units wide; a real
+Sawyer is 25 times the size of a 5 cm wooden block, this one 8 times).  Joints j0..j6 = base yaw,
+shoulder pitch, upper-arm roll, elbow pitch, forearm roll, wrist pitch, hand roll, as on Sawyer;
+position servos on every joint, gravity compensation on the links.  The gripper: two box fingers
+on slide joints, position servos with a force limit; the block is held by friction only (no weld).
+
+Control: end-effector pose control by damped least-squares differential inverse kinematics.  With
+e = (p* - p, rotation error as an axis-angle vector, weighted by ``W_ROT``) and J the 6 x 7 site
+Jacobian of the tool point,
+
+    dq = J^T (J J^T + lambda^2 I)^-1 e          (lambda = ``IK_DAMPING``)
+
+applied every control tick (10 ms) to the servos' targets, q_target = q + dq (clipped to the joint
+limits).  The tool point follows a straight line to each waypoint at ``SPEED`` units/s.
+
+Pick and place (``SawyerWorld.pick_and_place``): an action (shape, x, y, z, yaw, r, g, b) names the
+block to fetch by its shape and colour; that block waits in the supply area (x = 3.2, out of the
+camera's view; a fresh one appears there for every action, as if a person restocked it), the arm
+grasps it from above, lifts it, carries it over the structure, turns the hand to the action's yaw,
+lowers it to the action's (x, y, z) (or until it touches what is below) and opens.  Cubes and
+rectangles only: the pyramid has no pair of parallel faces for the fingers, so a goal or action
+with a "tetrahedron" is refused (``UserError``), as are positions outside ``WORKSPACE``.
+
+"Real" camera images (``SawyerWorld.camera``), unlike the training renders: shadow maps on;
+specular, shiny, less emissive materials (specular 0.5, shininess 0.5, emission 0.1 instead of
+0, 0, 0.25); a warmer key light from the side; Gaussian sensor noise (sigma 3/255); the arm and
+gripper in view; and a camera a little off the training camera: position (0.08, 5.1, 1.05)
+instead of (0, 5, 1) (0.14 away), pitched 1 degree down and turned 1 degree towards +x, fovy 46 instead of 45.
+
+Segmentation, as the paper's Sec. 4.4 (``segment``):
+1. colour filter: pixels whose HSV saturation and value exceed ``sat_min`` / ``val_min`` (the
+   blocks' colours have S, V >= 0.5; floor and arm are grey);
+2. connected components (4-neighbours whose chromaticity r, g, b / (r + g + b) differs by less
+   than ``chroma_tol``: shading changes brightness, not chromaticity), kept if >= ``min_pixels``;
+3. every pixel of a segment replaced by the segment's mean colour (``--mean-fill``);
+4. each mask replaced by its nearest neighbour in pixel MSE (= Hamming distance for binary masks)
+   among the masks of our rendered training set (``MaskIndex``, ``--nn-masks``): masks of
+   ``data.generate`` pairs, indexed by their 16 x 16 block averages; the 64 nearest there are
+   then compared exactly.  Cached under data/sawyer_masks.
+
+The embedder (``Embedder``), o_m = f_embedder(a_m): a two-layer MLP (features of the action -> 512
+-> D).  Its data: camera images of the gripper holding each of ``embed_blocks`` blocks (cubes and
+rectangles of random colours) at 100 positions each, the arm posed by inverse kinematics; the
+label is what f_percept says about the held block's segment (steps 1-4 above), the input is the
+action read from the gripper's true position.  Loss: mean squared error, Adam.
+
+Planning (``plan.algorithm1`` with the hooks ``embed`` and ``extra_cost``): the embedder replaces
+lines 6-8, and the cost of a sample is
+
+    d_m = ||o_goal - o_bar||_2 + c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
+
+with L2 the mean squared pixel error, c the mean distance between the goal's object vectors (so
+the weights do not depend on the model's scale), s_goal the observed segment of the nearest goal object
+(the paper: "a pixelwise L2 distance between the observed and rendered object segments and
+between the rendered object segments before and after use of the physics module").
+f_render costs ~8 ms a sample here (paper-size model, one thread), so the two pixel terms are
+rendered only for the best ``extra_frac`` (25%) of each CEM batch by object distance; the others
+get the batch's largest pixel term (they are far from being elites anyway).
+``--no-embedder`` observes sampled actions as plan.py does (rendered in the training world);
+``--no-extra-terms``, ``--no-nn-masks`` and ``--no-mean-fill`` are the ablations.
+
+Blocks here weigh a tenth of data.py's (``BLOCK_DENSITY``; relative masses, and so how blocks
+rest on each other, are the same) so that the fingers' friction can hold them.
+
+Letters in shape comments: M action samples, N goal objects, D object size, A = 8 numbers per action.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import data
+import mujoco  # after data: data sets MUJOCO_GL
+from data import SHAPES, Block, UserError, World
+
+SCALE = 5.0  # the arm is Sawyer x 5
+BASE = np.array([0.4, -2.1, data.FLOOR_Z])  # the arm's base, behind the block world
+SUPPLY = np.array([3.2, -0.4])  # where the next block waits (out of the camera's view)
+WORKSPACE = dict(x=(-1.75, 1.75), y=(-0.5, 0.0), z=(-0.1, 2.5), yaw=(0.0, np.pi))  # where actions may put blocks
+TCP_Z = 0.57  # the tool point, on the hand's axis: where a held block's centre is (top 0.05 below the palm)
+IK_DAMPING = 0.05
+W_ROT = 0.5  # weight of the rotation error (radians) against position error (units)
+SPEED = 3.5  # units / s of the tool point
+CTRL_DT = 0.01  # control tick (5 physics steps)
+OPEN, CLOSED = 0.55, 0.25  # finger targets: half-opening of the gripper (block half-width 0.4)
+HOME = np.array([2.0, -1.6, 2.6])  # tool point when waiting (behind the blocks, high)
+PICKABLE = ("cube", "horizontal_rectangle")
+BLOCK_DENSITY = 100  # data.py: 1000 (MuJoCo default); a 0.8 cube weighs 51 here, not 512, so friction can hold it
+ARM_JOINTS = [f"j{i}" for i in range(7)]
+
+
+# ----------------------------------------------------------------------------------------------
+# The scene: the block world of data.py, the arm, the "real" camera and lights
+# ----------------------------------------------------------------------------------------------
+def arm_xml() -> str:
+    """MJCF of the arm: Sawyer's kinematic chain j0..j6 with its link proportions x SCALE."""
+    s = SCALE
+    grey = 'material="arm"'
+    dark = 'material="arm_dark"'
+    r = 0.06 * s  # link radius
+    return f"""
+    <body name="pedestal" childclass="arm" pos="{BASE[0]} {BASE[1]} {BASE[2]}">
+      <geom type="cylinder" size="{0.09 * s} {0.15 * s}" pos="0 0 {0.15 * s}" {dark}/>
+      <body name="l0" pos="0 0 {0.30 * s}" gravcomp="1">
+        <joint name="j0" axis="0 0 1" range="-3.05 3.05" damping="2000" armature="50"/>
+        <geom type="cylinder" size="{0.075 * s} {0.04 * s}" pos="0 0 {0.04 * s}" {grey}/>
+        <geom type="capsule" fromto="0 0 {0.08 * s} {0.081 * s} 0 {0.237 * s}" size="{r}" {grey}/>
+        <body name="l1" pos="{0.081 * s} 0 {0.237 * s}" gravcomp="1">
+          <joint name="j1" axis="0 1 0" range="-3.0 2.2" damping="2000" armature="50"/>
+          <geom type="sphere" size="{1.2 * r}" {dark}/>
+          <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{r}" {grey}/>
+          <body name="l2" pos="{0.2 * s} 0 0" gravcomp="1">
+            <joint name="j2" axis="1 0 0" range="-3.04 3.04" damping="1000" armature="30"/>
+            <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{0.9 * r}" {grey}/>
+            <body name="l3" pos="{0.2 * s} 0 0" gravcomp="1">
+              <joint name="j3" axis="0 1 0" range="-3.04 3.04" damping="1000" armature="30"/>
+              <geom type="sphere" size="{1.05 * r}" {dark}/>
+              <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{0.8 * r}" {grey}/>
+              <body name="l4" pos="{0.2 * s} 0 0" gravcomp="1">
+                <joint name="j4" axis="1 0 0" range="-2.98 2.98" damping="500" armature="20"/>
+                <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{0.7 * r}" {grey}/>
+                <body name="l5" pos="{0.2 * s} 0 0" gravcomp="1">
+                  <joint name="j5" axis="0 1 0" range="-2.98 2.98" damping="500" armature="20"/>
+                  <geom type="sphere" size="{0.8 * r}" {dark}/>
+                  <geom type="capsule" fromto="0 0 0 {0.12 * s} 0 0" size="{0.6 * r}" {grey}/>
+                  <body name="hand" pos="{0.17 * s} 0 0" xyaxes="0 0 -1 0 1 0" gravcomp="1">
+                    <joint name="j6" axis="0 0 1" range="-4.71 4.71" damping="300" armature="10"/>
+                    <geom name="palm" type="box" size="0.3 0.7 0.06" pos="0 0 0.06" {dark}/>
+                    <site name="tcp" pos="0 0 {TCP_Z}" size="0.03"/>
+                    <body name="finger_a" pos="0 0 0.12" gravcomp="1">
+                      <joint name="fa" type="slide" axis="0 1 0" range="0.2 0.62" damping="200"/>
+                      <geom name="finger_a" type="box" size="0.12 0.05 0.27" pos="0 0.05 0.27" friction="1.5 0.02 0.001" {dark}/>
+                    </body>
+                    <body name="finger_b" pos="0 0 0.12" gravcomp="1">
+                      <joint name="fb" type="slide" axis="0 -1 0" range="0.2 0.62" damping="200"/>
+                      <geom name="finger_b" type="box" size="0.12 0.05 0.27" pos="0 -0.05 0.27" friction="1.5 0.02 0.001" {dark}/>
+                    </body>
+                  </body>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>"""
+
+
+def arm_actuators() -> str:
+    kp = {"j0": 4e5, "j1": 6e5, "j2": 3e5, "j3": 4e5, "j4": 1.5e5, "j5": 1.5e5, "j6": 8e4}
+    s = "".join(f'<position name="a_{j}" joint="{j}" kp="{kp[j]}" kv="{kp[j] / 10}" ctrlrange="-5 5"/>' for j in ARM_JOINTS)
+    s += '<position name="a_fa" joint="fa" kp="40000" kv="2000" ctrlrange="0 1" forcerange="-12000 12000"/>'
+    s += '<position name="a_fb" joint="fb" kp="40000" kv="2000" ctrlrange="0 1" forcerange="-12000 12000"/>'
+    return s
+
+
+@dataclass
+class Look:
+    """How the 'real' camera and scene look (the training world: see data.py)."""
+    cam_pos: tuple = (0.08, 5.1, 1.05)
+    pitch_deg: float = 1.0  # tilted down
+    yaw_deg: float = 1.0  # turned towards +x (image right)
+    fovy: float = 46.0
+    specular: float = 0.5
+    shininess: float = 0.5
+    emission: float = 0.1
+    noise: float = 3.0  # sensor noise sigma, 0-255 scale
+
+
+def scene_xml(capacity: dict[str, int], look: Look = Look()) -> str:
+    """The block world of data.py (same meshes, floor, back wall, physics) with the arm, the
+    'real' materials and lights, and two cameras: ``cam`` (the training camera) and ``real``."""
+    bodies, mats = [], []
+    for s in SHAPES:
+        for i in range(capacity.get(s, 0)):
+            n = f"{s}_{i}"
+            mats.append(f'<material name="m_{n}" rgba="0.5 0.5 0.5 1" specular="{look.specular}" '
+                        f'shininess="{look.shininess}" emission="{look.emission}"/>')
+            bodies.append(f'<body name="{n}" pos="{len(bodies) * 3} {data.PARK_Y} 0" gravcomp="1"><freejoint/>'
+                          f'<geom name="{n}" type="mesh" mesh="{s}" material="m_{n}" density="{BLOCK_DENSITY}"/></body>')
+    meshes = "".join(f'<mesh name="{s}" vertex="{data._vertices(s)}"/>' for s in SHAPES)
+    # the real camera: the training camera (x axis = world +x, y axis = world -z, looking along -y)
+    # turned by yaw about world z (towards +x, image right) and tilted down by pitch about world x
+    yaw, pitch = np.radians(look.yaw_deg), np.radians(look.pitch_deg)
+    Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    Rx = np.array([[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]])
+    xaxis, yaxis = Rz @ Rx @ np.array([1.0, 0, 0]), Rz @ Rx @ np.array([0, 0, -1.0])
+    cx, cy, cz = look.cam_pos
+    return f"""<mujoco model="o2p2 sawyer world">
+  <compiler angle="radian"/>
+  <option timestep="0.002"><flag multiccd="enable"/></option>
+  <visual><global offwidth="{data.RENDER}" offheight="{data.RENDER}"/><quality offsamples="0" shadowsize="2048"/>
+    <headlight ambient="0.1 0.1 0.1" diffuse="0.3 0.3 0.3"/></visual>
+  <default><default class="arm"><geom contype="2" conaffinity="1" friction="1 0.005 0.0001"/></default></default>
+  <asset>{meshes}
+    <material name="floor" rgba="0.85 0.84 0.82 1" emission="0.1" specular="0.2"/>
+    <material name="arm" rgba="0.55 0.55 0.57 1" specular="0.6" shininess="0.6"/>
+    <material name="arm_dark" rgba="0.15 0.15 0.16 1" specular="0.4" shininess="0.4"/>
+    {''.join(mats)}
+  </asset>
+  <worldbody>
+    <camera name="cam" pos="0 5 1" euler="-1.57 0 0" fovy="45"/>
+    <camera name="real" pos="{cx} {cy} {cz}" xyaxes="{' '.join(f'{v:.6f}' for v in (*xaxis, *yaxis))}" fovy="{look.fovy}"/>
+    <light diffuse="0.85 0.82 0.75" specular="0.3 0.3 0.3" dir="-0.35 -0.8 -0.5" pos="3 4 4" castshadow="true"/>
+    <light diffuse="0.6 0.6 0.65" specular="0.1 0.1 0.1" dir="0 -1 -0.1" pos="0 4 1" castshadow="false"/>
+    <geom name="floor" type="plane" pos="0 0 {data.FLOOR_Z}" size="6 6 0.1" material="floor"/>
+    <geom name="wall_back" type="box" pos="0 -4.1 0" size="20 0.1 20" rgba="0 0 0 0" group="3"/>
+    {arm_xml()}
+    {''.join(bodies)}
+  </worldbody>
+  <actuator>{arm_actuators()}</actuator>
+</mujoco>"""
+
+
+class SawyerWorld(World):
+    """data.World's block world with the arm in it.  ``reset`` / ``blocks`` / ``settle`` /
+    ``render`` (the training camera) work as in data.World; ``camera()`` is the real camera."""
+
+    def __init__(self, capacity: dict[str, int] | int = 6, look: Look = Look(), seed: int = 0):
+        self.capacity = {s: capacity for s in SHAPES} if isinstance(capacity, int) else dict(capacity)
+        self.look = look
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.capacity, look))
+        self.data = mujoco.MjData(self.model)
+        self.slots = {s: [self.model.body(f"{s}_{i}").id for i in range(self.capacity.get(s, 0))] for s in SHAPES}
+        self.renderer = None
+        self.shadows = False  # the training camera's renders (render(), masks()) stay as data.World's
+        self.active, self.shape_of = [], []
+        self.opt = mujoco.MjvOption()
+        self.opt.geomgroup[3] = 0
+        self.noise_rng = np.random.default_rng([seed, 99])
+        m = self.model
+        self.qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.vadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.fadr = [m.jnt_qposadr[m.joint(f).id] for f in ("fa", "fb")]
+        self.lo, self.hi = m.jnt_range[[m.joint(j).id for j in ARM_JOINTS]].T
+        self.tcp = m.site("tcp").id
+        self.hand = m.body("hand").id
+        self.act = np.array([m.actuator(f"a_{j}").id for j in ARM_JOINTS])
+        self.grip_act = [m.actuator("a_fa").id, m.actuator("a_fb").id]
+        self.arm_geoms = set(np.flatnonzero(m.geom_bodyid >= m.body("l0").id).tolist()) - \
+            set(m.body_geomadr[[b for s in self.slots.values() for b in s]].tolist())
+        self.real = None  # the real camera's renderer (shadows on)
+        self.q_home = None
+        self.recording: list[np.ndarray] | None = None  # set to [] to record camera frames while moving
+        self._t = 0
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self, blocks: list[Block]) -> None:
+        """Blocks in the scene, arm at home, gripper open, everything at rest."""
+        for b in blocks:
+            if b.shape not in PICKABLE:
+                pass  # goal states may be shown whatever their shapes; only picking refuses
+        super().reset(blocks)
+        self.home()
+
+    def home(self) -> None:
+        """Put the arm (kinematically) at its home pose, gripper open, servos holding it."""
+        if self.q_home is None:
+            self.q_home = self.solve_ik(HOME, 0.0, q0=np.array([0, -0.6, 0, 1.2, 0, 1.0, 0.0]))
+        self.set_arm(self.q_home, OPEN)
+
+    def set_arm(self, q: np.ndarray, grip: float) -> None:
+        d = self.data
+        d.qpos[self.qadr] = q
+        d.qvel[self.vadr] = 0
+        for a in self.fadr:
+            d.qpos[a] = grip
+        d.ctrl[self.act] = q
+        d.ctrl[self.grip_act] = grip
+        mujoco.mj_forward(self.model, d)
+
+    def arm_q(self) -> np.ndarray:
+        return self.data.qpos[self.qadr].copy()
+
+    def tool(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tool point position (3,) and hand rotation matrix (3, 3)."""
+        return self.data.site_xpos[self.tcp].copy(), self.data.xmat[self.hand].reshape(3, 3).copy()
+
+    # -- inverse kinematics -------------------------------------------------------------------
+    @staticmethod
+    def target_rot(yaw: float) -> np.ndarray:
+        """Hand pointing down (its z axis = world -z), fingers closing along the block's y axis
+        turned by ``yaw``: columns x, y, z of the hand frame in world coordinates."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.array([[-c, -s, 0.0], [-s, c, 0.0], [0.0, 0.0, -1.0]])  # x = y cross z, y = (-s, c, 0), z = -z
+
+    def ik_step(self, p_star: np.ndarray, R_star: np.ndarray, max_step: float = 0.15) -> tuple[np.ndarray, float]:
+        """One damped least-squares step from the current state:
+        e = (p* - p, W_ROT * axis-angle(R* R^T)),  dq = J^T (J J^T + lambda^2 I)^-1 e.
+        Returns (dq (7,), |position error|)."""
+        m, d = self.model, self.data
+        p, R = self.tool()
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, jr, self.tcp)
+        J = np.concatenate([jp[:, self.vadr], W_ROT * jr[:, self.vadr]])  # (6, 7)
+        dR = R_star @ R.T
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, dR.ravel())
+        rot = np.zeros(3)
+        mujoco.mju_quat2Vel(rot, quat, 1.0)  # axis * angle
+        e = np.concatenate([p_star - p, W_ROT * rot])  # (6,)
+        dq = J.T @ np.linalg.solve(J @ J.T + IK_DAMPING ** 2 * np.eye(6), e)  # (7,)
+        n = np.abs(dq).max()
+        if n > max_step:
+            dq *= max_step / n
+        return dq, float(np.linalg.norm(p_star - p))
+
+    def solve_ik(self, p_star, yaw: float, q0=None, iters: int = 300, tol: float = 1e-3) -> np.ndarray:
+        """Joint angles that put the tool point at ``p_star``, hand down at ``yaw`` (kinematics
+        only, the simulation state is restored).  Raises UserError if the pose is out of reach."""
+        d = self.data
+        saved = d.qpos.copy()
+        q = self.arm_q() if q0 is None else np.asarray(q0, float).copy()
+        R_star = self.target_rot(yaw)
+        err = np.inf
+        for _ in range(iters):
+            d.qpos[self.qadr] = q
+            mujoco.mj_kinematics(self.model, d)
+            mujoco.mj_comPos(self.model, d)
+            dq, err = self.ik_step(np.asarray(p_star, float), R_star)
+            q = np.clip(q + dq, self.lo, self.hi)
+            if err < tol and np.abs(dq).max() < 1e-4:
+                break
+        d.qpos[:] = saved
+        mujoco.mj_forward(self.model, d)
+        if err > 0.02:
+            raise UserError(f"the arm cannot reach {np.round(p_star, 2).tolist()} (yaw {yaw:.2f}): "
+                            f"inverse kinematics stops {err:.2f} away")
+        return q
+
+    # -- the real camera ----------------------------------------------------------------------
+    def camera(self, noise: bool = True) -> np.ndarray:
+        """The real camera's image, uint8 (64, 64, 3): shadows, shiny materials, the arm in view,
+        rendered at 128 and downsampled as data.py does, then sensor noise."""
+        if self.real is None:
+            self.real = mujoco.Renderer(self.model, data.RENDER, data.RENDER)
+            self.real.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = True
+        self.real._gl_context.make_current()
+        self.real.update_scene(self.data, camera="real", scene_option=self.opt)
+        img = data.downsample2(self.real.render()[::-1])
+        if noise and self.look.noise > 0:
+            img = img + self.noise_rng.normal(0, self.look.noise, img.shape)
+        return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+    def camera_masks(self) -> np.ndarray:
+        """True visible masks of the active blocks in the real camera, bool (N, 64, 64) (for tests)."""
+        self.real.enable_segmentation_rendering()
+        self.real.update_scene(self.data, camera="real", scene_option=self.opt)
+        seg = self.real.render()[::-1][..., 0]
+        self.real.disable_segmentation_rendering()
+        geoms = self.model.body_geomadr[self.active]
+        full = (seg[None] == geoms[:, None, None]).astype(np.float32)
+        return data.downsample2(full.transpose(1, 2, 0)).transpose(2, 0, 1) > 0.5
+
+    def close(self) -> None:
+        super().close()
+        if self.real is not None:
+            self.real.close()
+            self.real = None
+
+    # -- blocks coming and going ------------------------------------------------------------------
+    def add_block(self, b: Block) -> int:
+        """Bring one more block into the scene (a free slot of its shape); returns its index."""
+        free = [body for body in self.slots[b.shape] if body not in self.active]
+        if not free:
+            raise UserError(f"no free {b.shape} in this SawyerWorld (capacity {self.capacity}): make it larger")
+        self.active.append(free[0])
+        self.shape_of.append(b.shape)
+        self.set_block(len(self.active) - 1, b)
+        mujoco.mj_forward(self.model, self.data)
+        return len(self.active) - 1
+
+    def _contacts_of(self, i: int) -> set[int]:
+        """Geoms touching active block ``i``."""
+        g = self.model.body_geomadr[self.active[i]]
+        out = set()
+        for c in self.data.contact[:self.data.ncon]:
+            if c.geom1 == g:
+                out.add(int(c.geom2))
+            elif c.geom2 == g:
+                out.add(int(c.geom1))
+        return out
+
+    # -- motion -----------------------------------------------------------------------------
+    def hand_yaw(self) -> float:
+        R = self.tool()[1]
+        return float(np.arctan2(-R[0, 1], R[1, 1]))
+
+    def tick(self, p_star, yaw: float, grip: float) -> float:
+        """One control tick: a DLS step towards (p_star, yaw) into the servo targets, then 10 ms of
+        physics.  Returns the position error before the step."""
+        dq, err = self.ik_step(np.asarray(p_star, float), self.target_rot(yaw), max_step=0.05)
+        self.data.ctrl[self.act] = np.clip(self.arm_q() + dq, self.lo, self.hi)
+        self.data.ctrl[self.grip_act] = grip
+        mujoco.mj_step(self.model, self.data, nstep=int(round(CTRL_DT / self.model.opt.timestep)))
+        if self.recording is not None and len(self.recording) < 400 and self._t % 25 == 0:
+            self.recording.append(self.camera())
+        self._t += 1
+        return err
+
+    def move(self, p, yaw: float, grip: float, speed: float = SPEED, tol: float = 0.03, stop=None,
+             timeout: float = 8.0) -> bool:
+        """Move the tool point along a straight line to ``p`` (hand yaw and gripper interpolated
+        alongside) at ``speed``; ``stop()`` -> True ends the move early.  Returns whether ``p``
+        was reached within ``tol``."""
+        p0, y0 = self.tool()[0], self.hand_yaw()
+        p = np.asarray(p, float)
+        n = max(int(np.linalg.norm(p - p0) / speed / CTRL_DT), int(abs(yaw - y0) / 1.5 / CTRL_DT), 1)
+        g0 = float(self.data.ctrl[self.grip_act[0]])
+        for k in range(int(n + timeout / CTRL_DT)):
+            f = min((k + 1) / n, 1.0)
+            self.tick(p0 + f * (p - p0), y0 + f * (yaw - y0), g0 + f * (grip - g0))
+            if stop is not None and stop():
+                return False
+            if f >= 1.0 and np.linalg.norm(self.tool()[0] - p) < tol and np.abs(self.data.qvel[self.vadr]).max() < 0.05:
+                return True
+        return False
+
+    def joint_move(self, q, grip: float, seconds: float = 1.0) -> None:
+        """Interpolate the servo targets to joint angles ``q`` (no IK), then hold briefly."""
+        q0 = self.arm_q()
+        n = max(int(seconds / CTRL_DT), 1)
+        for k in range(n + 20):
+            f = min((k + 1) / n, 1.0)
+            self.data.ctrl[self.act] = q0 + f * (q - q0)
+            self.data.ctrl[self.grip_act] = grip
+            mujoco.mj_step(self.model, self.data, nstep=int(round(CTRL_DT / self.model.opt.timestep)))
+            if f >= 1.0 and np.abs(self.data.qvel[self.vadr]).max() < 0.05:
+                break
+
+    def wait(self, seconds: float, grip: float) -> None:
+        p, y = self.tool()[0], self.hand_yaw()
+        for _ in range(int(seconds / CTRL_DT)):
+            self.tick(p, y, grip)
+
+    def check_action(self, a: np.ndarray) -> None:
+        """Refuse, with a clear message, an action the arm cannot carry out."""
+        shape = SHAPES[int(a[0])]
+        if shape not in PICKABLE:
+            raise UserError(f"the arm cannot pick a {shape}: its parallel gripper holds only "
+                            f"{' and '.join(PICKABLE)} (a pyramid has no two parallel faces)")
+        for name, v in zip(("x", "y", "z"), a[1:4]):
+            lo, hi = WORKSPACE[name]
+            if not lo - 1e-6 <= v <= hi + 1e-6:
+                raise UserError(f"action {name} = {v:.3f} is outside the arm's workspace [{lo}, {hi}] "
+                                f"(WORKSPACE in sawyer_sim.py)")
+
+    def pick_and_place(self, a: np.ndarray, settle_steps: int = 1000) -> dict:
+        """Fetch the block of the action's shape and colour from the supply area, carry it to the
+        action's position and yaw, release it, and let the scene settle.  Returns a record with
+        the block's index, where it was let go and where it came to rest."""
+        self.check_action(a)
+        b = Block(SHAPES[int(a[0])], [SUPPLY[0], SUPPLY[1], data.FLOOR_Z + data.HALF[SHAPES[int(a[0])]][2]],
+                  data.yaw_quat(0.0), np.clip(a[5:8], 0, 1))
+        i = self.add_block(b)
+        target = np.asarray(a[1:4], float)
+        yaw = float(a[4]) if b.shape == "cube" else 0.0
+        if b.shape == "cube":  # a cube looks the same every quarter turn: turn the hand at most 45 degrees
+            yaw = (yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        others = [j for j in range(len(self.active)) if j != i]
+        top = max([self.data.qpos[self._qadr(self.active[j])[0] + 2] + 0.57 for j in others] + [0.0])
+        carry = float(np.clip(max(top + 0.65, target[2] + 0.3, 1.0), None, 3.1))
+        pick = b.pos.copy()
+        self.joint_move(self.q_home, OPEN, 0.6)  # the same arm configuration every time
+        ok = self.move(pick + [0, 0, 0.9], 0.0, OPEN)
+        ok &= self.move(pick, 0.0, OPEN, speed=1.5)
+        self.wait(0.3, CLOSED)
+        self.move(pick + [0, 0, 0.9], 0.0, CLOSED, speed=1.5)
+        self.move([pick[0], pick[1], carry], 0.0, CLOSED)
+        self.move([target[0], target[1], carry], yaw, CLOSED)
+        touched = lambda: bool(self._contacts_of(i) - self.arm_geoms)  # the held block touches a block or the floor
+        self.move(target, yaw, CLOSED, speed=1.0, stop=touched, timeout=2.0)
+        released_at = self.blocks()[i]
+        self.wait(0.4, OPEN)
+        p = self.tool()[0]
+        self.move([p[0], p[1], max(p[2] + 0.7, carry)], yaw, OPEN, speed=1.5)
+        self.move(HOME, 0.0, OPEN)
+        self.settle(max_steps=settle_steps)
+        held = np.hypot(*(released_at.pos[:2] - b.pos[:2])) > 0.5  # it left the supply area
+        return dict(index=i, released=released_at, rest=self.blocks()[i], grasped=bool(held))
+
+
+# ----------------------------------------------------------------------------------------------
+# Segmentation of camera images (Sec. 4.4): colour filter, components, mean colour, nearest mask
+# ----------------------------------------------------------------------------------------------
+def colour_filter(img: np.ndarray, sat_min: float = 0.3, val_min: float = 0.25) -> np.ndarray:
+    """Pixels coloured like a block: HSV saturation (max - min) / max > sat_min and value
+    max > val_min.  img uint8 (H, W, 3) -> bool (H, W).
+
+    >>> colour_filter(np.array([[[200, 40, 40], [180, 180, 175], [20, 5, 5]]], np.uint8)).tolist()
+    [[True, False, False]]
+    """
+    x = img.astype(np.float32) / 255
+    mx, mn = x.max(-1), x.min(-1)
+    return ((mx - mn) / np.maximum(mx, 1e-6) > sat_min) & (mx > val_min)
+
+
+def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.06, min_pixels: int = 10) -> np.ndarray:
+    """Connected components of ``keep`` (4-neighbours), two neighbours joined when their
+    chromaticity rgb / (r + g + b) differs by less than ``chroma_tol`` (max over channels);
+    components of at least ``min_pixels`` pixels, largest first, as bool (K, H, W).
+
+    >>> img = np.zeros((4, 6, 3), np.uint8); img[:, :3] = (200, 30, 30); img[:, 3:] = (30, 30, 200)
+    >>> components(img, np.ones((4, 6), bool), min_pixels=4).sum((1, 2)).tolist()
+    [12, 12]
+    """
+    x = img.astype(np.float32)
+    chroma = x / np.maximum(x.sum(-1, keepdims=True), 1.0)
+    H, W = keep.shape
+    parent = np.arange(H * W)
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    right = keep[:, :-1] & keep[:, 1:] & (np.abs(chroma[:, :-1] - chroma[:, 1:]).max(-1) < chroma_tol)
+    down = keep[:-1] & keep[1:] & (np.abs(chroma[:-1] - chroma[1:]).max(-1) < chroma_tol)
+    for r, c in zip(*np.nonzero(right)):
+        a, b = find(r * W + c), find(r * W + c + 1)
+        if a != b:
+            parent[b] = a
+    for r, c in zip(*np.nonzero(down)):
+        a, b = find(r * W + c), find((r + 1) * W + c)
+        if a != b:
+            parent[b] = a
+    roots = np.array([find(i) for i in range(H * W)]).reshape(H, W)
+    labels, counts = np.unique(roots[keep], return_counts=True)
+    order = np.argsort(-counts, kind="stable")
+    return np.stack([roots == labels[i] for i in order if counts[i] >= min_pixels] or [np.zeros((H, W), bool)])[
+        : sum(counts >= min_pixels)]
+
+
+class MaskIndex:
+    """Nearest neighbour, in pixel MSE, among the masks of our rendered training set.
+
+    For binary masks the pixel MSE is the Hamming distance / 4096.  The index holds every
+    non-empty mask (M0 and M1) of a ``data.generate`` dataset, packed to bits, plus its 16 x 16
+    block averages; a query takes the ``candidates`` nearest by those averages (one matrix
+    product) and returns the exact-Hamming nearest among them.  Built once, cached as index.npz
+    next to the shards."""
+
+    def __init__(self, folder: str = "data/sawyer_masks_1200", n: int = 1200, candidates: int = 64, quiet: bool = False):
+        folder = Path(folder)
+        cache = folder / "index.npz"
+        if not cache.exists():
+            if not (folder / "config.json").exists() or json.loads((folder / "config.json").read_text()).get("n") != n:
+                if not quiet:
+                    print(f"mask index: generating {n} training pairs into {folder} (once)", flush=True)
+                data.generate(data.DataConfig(n=n, out=str(folder), workers=1, shard=400, seed=0))
+            d = data.load_dataset(folder)
+            M = np.concatenate([d["M0"].reshape(-1, data.IMG, data.IMG), d["M1"].reshape(-1, data.IMG, data.IMG)])
+            M = M[M.sum((1, 2)) > 0]
+            M = np.unique(np.packbits(M.reshape(len(M), -1), axis=1), axis=0)  # (P, 512) distinct masks
+            data.atomic_write(cache, lambda p: np.savez(open(p, "wb"), bits=M))
+        self.bits = np.load(cache)["bits"]  # (P, 512) uint8
+        full = np.unpackbits(self.bits, axis=1).reshape(-1, data.IMG, data.IMG)
+        self.coarse = self._coarse(full)  # (P, 256)
+        self.c2 = (self.coarse ** 2).sum(1)
+        self.words = self.bits.view(np.uint64)  # (P, 64)
+        self.candidates = candidates
+
+    @staticmethod
+    def _coarse(m: np.ndarray) -> np.ndarray:
+        return m.reshape(len(m), 16, 4, 16, 4).mean((2, 4)).reshape(len(m), -1).astype(np.float32)
+
+    def __len__(self):
+        return len(self.bits)
+
+    def nearest(self, masks: np.ndarray) -> np.ndarray:
+        """bool (K, 64, 64) -> the nearest training mask of each, bool (K, 64, 64)."""
+        if len(masks) == 0:
+            return masks
+        q = self._coarse(masks)
+        d = self.c2[None] - 2 * q @ self.coarse.T  # (K, P) squared distance, up to a constant per row
+        cand = np.argpartition(d, min(self.candidates, len(self) - 1), axis=1)[:, : self.candidates]  # (K, c)
+        qw = np.packbits(masks.reshape(len(masks), -1), axis=1).view(np.uint64)  # (K, 64)
+        ham = np.bitwise_count(self.words[cand] ^ qw[:, None]).sum(-1)  # (K, c)
+        best = cand[np.arange(len(masks)), ham.argmin(1)]
+        return np.unpackbits(self.bits[best], axis=1).reshape(-1, data.IMG, data.IMG).astype(bool)
+
+
+@dataclass
+class SegConfig:
+    sat_min: float = 0.22
+    val_min: float = 0.25
+    chroma_tol: float = 0.08
+    min_pixels: int = 20
+    mean_fill: bool = True
+    nn_masks: bool = True
+
+
+def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None) -> tuple[np.ndarray, np.ndarray]:
+    """A camera image -> its object segments as the model sees them: (segments uint8 (K, 64, 64, 3),
+    masks bool (K, 64, 64)).  Steps 1-4 of the module docstring; ``seg.mean_fill`` and
+    ``seg.nn_masks`` switch steps 3 and 4 (the ablations)."""
+    masks = components(img, colour_filter(img, seg.sat_min, seg.val_min), seg.chroma_tol, seg.min_pixels)
+    if not len(masks):
+        return np.zeros((0, data.IMG, data.IMG, 3), np.uint8), masks
+    colours = np.stack([img[m].mean(0) for m in masks])  # (K, 3) mean colour inside each raw segment
+    if seg.nn_masks and index is not None:
+        masks = index.nearest(masks)
+    if seg.mean_fill:
+        segs = (masks[..., None] * colours[:, None, None]).round().astype(np.uint8)
+    else:
+        segs = img[None] * masks[..., None]
+    return segs, masks
+
+
+# ----------------------------------------------------------------------------------------------
+# The embedder, o_m = f_embedder(a_m)
+# ----------------------------------------------------------------------------------------------
+def features(a: np.ndarray) -> torch.Tensor:
+    """Actions (M, 8) -> the embedder's input (M, 10): shape one-hot (cube, rectangle), x, y, z
+    scaled to about [-1, 1], sin and cos of 4 yaw (a cube repeats every quarter turn; the
+    rectangle's yaw is 0), rgb.
+
+    >>> tuple(features(np.zeros((2, 8))).shape)
+    (2, 10)
+    """
+    a = np.asarray(a, float).reshape(-1, 8)
+    lo = np.array([WORKSPACE[k][0] for k in "xyz"])
+    hi = np.array([WORKSPACE[k][1] for k in "xyz"])
+    xyz = 2 * (a[:, 1:4] - lo) / (hi - lo) - 1
+    f = np.concatenate([(a[:, :1] == 0), (a[:, :1] == 1), xyz, np.sin(4 * a[:, 4:5]), np.cos(4 * a[:, 4:5]), a[:, 5:8]], 1)
+    return torch.as_tensor(f, dtype=torch.float32)
+
+
+class Embedder(torch.nn.Module):
+    """f_embedder: a two-layer MLP, action features (M, 10) -> o_m (M, D).  It predicts the
+    targets standardised per dimension (``mean``, ``std`` of its training targets) and maps back:
+    o_m = mean + std * MLP(features(a_m))."""
+
+    def __init__(self, D: int, hidden: int = 512, mean=None, std=None):
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(10, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, D))
+        self.register_buffer("mean", torch.zeros(D) if mean is None else mean)
+        self.register_buffer("std", torch.ones(D) if std is None else std)
+
+    def forward(self, a: np.ndarray) -> torch.Tensor:
+        return self.mean + self.std * self.net(features(a))
+
+
+def held_views(n_blocks: int = 16, positions: int = 100, seed: int = 0, cache: str = "data/sawyer_embed",
+               quiet: bool = False) -> dict:
+    """Camera images of the gripper holding each of ``n_blocks`` blocks (half cubes, half
+    rectangles, random colours) at ``positions`` random poses in the workspace, the arm posed by
+    inverse kinematics.  Returns images uint8 (P, 64, 64, 3), the held block's true mask in the
+    camera (P, 64, 64) (only to pick its segment) and the actions read off the gripper (P, 8).
+    Cached: it does not depend on the model."""
+    path = Path(cache) / f"held_{n_blocks}x{positions}_seed{seed}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    rng = np.random.default_rng([seed, 5])
+    w = SawyerWorld(1)
+    imgs, masks, acts = [], [], []
+    prog = data.Progress(n_blocks * positions, unit="views", name="held views", every=10.0)
+    for k in range(n_blocks):
+        shape = PICKABLE[k % 2]
+        rgb = data.random_rgb(rng)
+        for j in range(positions):
+            pos = np.array([rng.uniform(*WORKSPACE[c]) for c in "xyz"])
+            yaw = rng.uniform(-np.pi / 4, np.pi / 4) if shape == "cube" else 0.0
+            w.reset([Block(shape, pos, data.yaw_quat(yaw), rgb)])
+            q = w.solve_ik(pos, yaw, q0=w.q_home)
+            w.set_arm(q, data.HALF[shape][1])
+            w.hold(0)
+            p, R = w.tool()  # the gripper's true pose: where the block is
+            w.set_block(0, Block(shape, p, data.yaw_quat(np.arctan2(-R[0, 1], R[1, 1])), rgb))
+            mujoco.mj_forward(w.model, w.data)
+            imgs.append(w.camera())
+            masks.append(w.camera_masks()[0])
+            acts.append([SHAPES.index(shape), *p, yaw % np.pi, *rgb])
+            prog.update(k * positions + j + 1)
+    w.close()
+    out = dict(images=np.stack(imgs), masks=np.stack(masks), actions=np.array(acts, float))
+    data.atomic_write(path, lambda f: np.savez(open(f, "wb"), **out))
+    return out
+
+
+def embedder_targets(views: dict, learned, seg: SegConfig, index) -> tuple[np.ndarray, torch.Tensor]:
+    """What the perception module says about each held block: f_percept of the segment (steps
+    1-4) that overlaps the block's true mask most.  Returns (actions (P', 8), o (P', D)) for the
+    views where that segment covers the block with IoU > 0.3."""
+    keep, S = [], []
+    for i, (img, true) in enumerate(zip(views["images"], views["masks"])):
+        segs, masks = segment(img, seg, index)
+        if not len(masks):
+            continue
+        iou = (masks & true).sum((1, 2)) / np.maximum((masks | true).sum((1, 2)), 1)
+        if iou.max() > 0.3:
+            keep.append(i)
+            S.append(segs[int(iou.argmax())])
+    from perceive import images as to_images
+    o = learned.percept(to_images(np.stack(S))[:, None])[:, 0]  # (P', D)
+    return views["actions"][keep], o
+
+
+def train_embedder(actions: np.ndarray, o: torch.Tensor, seconds: float = 120.0, steps: int = 3000, seed: int = 0,
+                   quiet: bool = False) -> tuple[Embedder, list[float]]:
+    """Fit f_embedder(a) to o by mean squared error with Adam (lr 1e-3, batch 128), for ``steps``
+    or ``seconds``.  Returns the model and the loss every 100 steps (first = before training)."""
+    torch.manual_seed(seed)
+    Y = o.float()
+    f = Embedder(o.shape[1], mean=Y.mean(0), std=Y.std(0).clamp_min(1e-3 * float(Y.std())))
+    opt = torch.optim.Adam(f.net.parameters(), lr=1e-3)
+    rng = np.random.default_rng(seed)
+    X = actions
+    losses, t0 = [], time.time()
+    with torch.no_grad():
+        losses.append(float(((f(X) - Y) ** 2).mean()))
+    for step in range(steps):
+        idx = rng.integers(0, len(X), 128)
+        loss = ((f(X[idx]) - Y[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if (step + 1) % 100 == 0:
+            with torch.no_grad():
+                losses.append(float(((f(X) - Y) ** 2).mean()))
+            if time.time() - t0 > seconds:
+                break
+    if not quiet:
+        print(f"embedder: {len(X)} views, {step + 1} steps in {time.time() - t0:.0f}s, "
+              f"mse {losses[0]:.4f} -> {losses[-1]:.4f} (mean |o|^2/D {float((Y ** 2).mean()):.4f})", flush=True)
+    return f.eval(), losses
+
+
+# ----------------------------------------------------------------------------------------------
+# Planning: Algorithm 1 with the embedder and the two extra objective terms
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class SawyerConfig:
+    """Build goal towers with the simulated Sawyer from camera images (Sec. 4.4)."""
+    eval: bool = False
+    "build every goal of --goals with the arm and score them; last line `sawyer built n/N`"
+    true_actions: bool = False
+    "instead of planning: pick and place every goal block at its true pose; how often within --place-tol"
+    make_goals: bool = False
+    "(re)write the goal set --goals: 20 random stable structures (seed 2019) + 5 bridge goals"
+    checkpoint: str = "results/o2p2_pretrained.pt"
+    "trained O2P2 weights (train.load_model)"
+    goals: str = "goals/sawyer"
+    "the goal set (made with --make-goals if missing)"
+    limit: int = 0
+    "build at most this many goals (0 = all)"
+    out: str = "results/sawyer_eval"
+    "output prefix: PREFIX.json, PREFIX.png (goal | final camera image), and results/sawyer_strip.png"
+    embedder: bool = True
+    "the embedder replaces Algorithm 1 lines 6-8 (else: render each sample in the training world, as plan.py)"
+    extra_terms: bool = True
+    "add the pixel L2 terms (observed vs rendered segment, rendered before vs after physics) to the cost"
+    nn_masks: bool = True
+    "segmentation step 4: replace each mask by its nearest training mask"
+    mean_fill: bool = True
+    "segmentation step 3: fill each segment with its mean colour"
+    w_obs: float = 10.0
+    "weight of L2(f_render(o_bar), s_goal) (mean squared pixel error of [0, 1] pixels, times the mean distance between goal objects)"
+    w_move: float = 10.0
+    "weight of L2(f_render(o_m), f_render(o_bar)) (same units)"
+    extra_frac: float = 0.25
+    "the pixel terms are rendered for this best fraction (by object distance) of each CEM batch; the rest get the batch's largest value"
+    iters: int = 3
+    "CEM iterations per action (paper 5)"
+    samples: int = 200
+    "CEM samples per iteration (paper 1000)"
+    elite_frac: float = 0.1
+    "CEM elite fraction (paper 0.1)"
+    embed_blocks: int = 10
+    "blocks in the embedder's data (half cubes, half rectangles)"
+    embed_positions: int = 100
+    "poses per block (the paper: 100)"
+    embed_steps: int = 3000
+    "Adam steps (batch 128) of the embedder"
+    embed_seconds: float = 120.0
+    "wall-clock cap on the embedder's training"
+    mask_pairs: int = 1200
+    "training pairs whose masks the nearest-neighbour step searches (generated once into data/sawyer_masks_N)"
+    threshold: float = 0.2
+    "a build succeeds when every shape matches and the largest matched error is below this"
+    place_tol: float = 0.1
+    "with --true-actions: a placement counts when the block rests within this of its target (max over x, y, z)"
+    threads: int = 1
+    "torch CPU threads"
+    seed: int = 0
+    "goal j is planned with numpy Generator([seed, j])"
+
+
+PRESETS = {"tiny": dict(limit=2, samples=60, iters=2, embed_steps=300),
+           "paper": dict(iters=5, samples=1000)}
+
+
+class CubeRectDist:
+    """CEM's distribution over actions, as plan.ActionDist, restricted to the shapes the arm can pick."""
+
+    def __init__(self, dist):
+        self.dist = dist
+        self.dist.probs[:, SHAPES.index("tetrahedron")] = 0
+        self.dist.probs /= self.dist.probs.sum(1, keepdims=True)
+
+    def sample(self, rng, m):
+        return self.dist.sample(rng, m)
+
+    def fit(self, elite):
+        return CubeRectDist(self.dist.fit(elite))
+
+
+def action_bounds() -> tuple[np.ndarray, np.ndarray]:
+    lo = np.array([WORKSPACE["x"][0], WORKSPACE["y"][0], WORKSPACE["z"][0], 0.0, 0, 0, 0])
+    hi = np.array([WORKSPACE["x"][1], WORKSPACE["y"][1], WORKSPACE["z"][1], np.pi, 1, 1, 1])
+    return lo, hi
+
+
+class Builder:
+    """Everything one evaluation shares: the model, the arm's world, the mask index, the embedder."""
+
+    def __init__(self, cfg: SawyerConfig, quiet: bool = False):
+        import plan
+        import train
+        self.plan, self.cfg = plan, cfg
+        torch.set_num_threads(cfg.threads)
+        model = train.load_model(cfg.checkpoint)
+        self.model = model
+        self.learned = plan.Learned(model, physics=True)
+        self.seg = SegConfig(mean_fill=cfg.mean_fill, nn_masks=cfg.nn_masks)
+        self.index = MaskIndex(f"data/sawyer_masks_{cfg.mask_pairs}", cfg.mask_pairs, quiet=quiet) if cfg.nn_masks else None
+        self.world = SawyerWorld(6)
+        self.embedder, self.embed_loss = None, []
+        if cfg.embedder:
+            t = time.time()
+            views = held_views(cfg.embed_blocks, cfg.embed_positions)
+            acts, o = embedder_targets(views, self.learned, self.seg, self.index)
+            self.embedder, self.embed_loss = train_embedder(acts, o, cfg.embed_seconds, cfg.embed_steps, quiet=quiet)
+            self.embed_seconds = time.time() - t
+        self.renderer = None if cfg.embedder else plan.ActionRenderer()
+
+    def observe_camera(self) -> torch.Tensor:
+        """Line 3 (and the goal): the real camera image, segmented (steps 1-4), as the model's
+        input (K, 3, 64, 64)."""
+        from perceive import images
+        segs, _ = segment(self.world.camera(), self.seg, self.index)
+        return images(segs) if len(segs) else torch.zeros(0, 3, data.IMG, data.IMG)
+
+    @torch.no_grad()
+    def build(self, goal: dict, rng: np.random.Generator, record: bool = False) -> dict:
+        """Show the goal to the camera, then plan and build it with the arm.  Returns a record."""
+        plan, cfg, w = self.plan, self.cfg, self.world
+        for b in goal["blocks"]:
+            if b.shape not in PICKABLE:
+                raise UserError(f"goal {goal['id']} has a {b.shape}: the arm picks only {' and '.join(PICKABLE)}")
+        w.reset(goal["blocks"])
+        goal_img = w.camera()
+        S_goal = self.observe_camera()  # (N, 3, 64, 64)
+        w.reset([])
+        w.recording = [] if record else None
+        plan_s, t_exec = [0.0], [0.0]
+        O_goal = self.learned.percept(S_goal[None])[0] if len(S_goal) else None
+        scale = float(torch.pdist(O_goal).mean()) if O_goal is not None and len(O_goal) > 1 else \
+            float(O_goal.norm(dim=1).mean()) if O_goal is not None else 1.0  # the pixel terms' unit
+
+        def embed(a):
+            return self.embedder(a)[:, None]  # (M, 1, D)
+
+        def extra_cost(a, o_m, o_bar, goal_index):
+            d = (o_bar - O_goal[goal_index]).norm(dim=1)  # line 12's d_m again, to choose whom to render
+            k = max(1, int(np.ceil(cfg.extra_frac * len(a))))
+            best = torch.argsort(d)[:k]
+            R = self.model.render(torch.cat([o_bar[best], o_m[best]])[:, None], None)[0]  # (2k, 3, 64, 64)
+            R_bar, R_m = R[:k], R[k:]
+            term = scale * (cfg.w_obs * ((R_bar - S_goal[goal_index[best.numpy()]]) ** 2).mean((1, 2, 3))
+                    + cfg.w_move * ((R_m - R_bar) ** 2).mean((1, 2, 3)))
+            out = torch.full((len(a),), float(term.max()))
+            out[best] = term
+            return out
+
+        def search(cost_fn):
+            t = time.perf_counter()
+            r = plan.cem(cost_fn, CubeRectDist(plan.ActionDist(*action_bounds())), rng, cfg.iters, cfg.samples,
+                         cfg.elite_frac)
+            plan_s[0] += time.perf_counter() - t
+            return r
+
+        def execute(a):
+            t = time.perf_counter()
+            w.pick_and_place(a)
+            t_exec[0] += time.perf_counter() - t
+
+        t0 = time.perf_counter()
+        steps = []
+        if len(S_goal):
+            steps = plan.algorithm1(S_goal, self.learned.percept, self.learned.physics_new, self.renderer,
+                                    self.observe_camera, execute, search,
+                                    embed=embed if cfg.embedder else None,
+                                    extra_cost=extra_cost if cfg.extra_terms else None)
+        built = w.blocks()
+        s = plan.score_build(goal["blocks"], built, cfg.threshold)
+        frames = w.recording or []
+        w.recording = None
+        return dict(id=goal["id"], success=s["success"], max_error=s["max_error"], shapes_ok=s["shapes_ok"],
+                    n_goal=len(goal["blocks"]), n_segments=len(S_goal), n_built=len(built),
+                    plan_seconds_per_action=plan_s[0] / max(len(steps), 1), exec_seconds=t_exec[0],
+                    seconds=time.perf_counter() - t0, goal_image=goal_img, final_image=w.camera(), frames=frames,
+                    actions=[dict(shape=SHAPES[int(st["action"][0])], xyz=st["action"][1:4].round(3).tolist(),
+                                  yaw=round(float(st["action"][4]), 3), rgb=st["action"][5:8].round(3).tolist(),
+                                  d=st["d"]) for st in steps],
+                    built=[b.to_json() for b in built])
+
+
+# ----------------------------------------------------------------------------------------------
+# Goals, evaluation, pick and place alone
+# ----------------------------------------------------------------------------------------------
+def make_goals(folder: str = "goals/sawyer", n_random: int = 20, seed: int = 2019, quiet: bool = False) -> Path:
+    """25 goals of cubes and rectangles, 2 to 5 blocks: ``n_random`` from data.random_goal (numpy
+    Generator(seed); structures with a pyramid or a block outside WORKSPACE are drawn again),
+    block counts 2, 3, 4, 5 in turn, then the shared bridge goals 0-4 (5 blocks, only cubes and
+    rectangles).  Written as a goal set (goals.json, <id>.png = the training camera, masks.npz)."""
+    rng = np.random.default_rng(seed)
+    goals = []
+    inside = lambda b: all(WORKSPACE[k][0] - 1e-6 <= v <= WORKSPACE[k][1] + 1e-6 for k, v in zip("xyz", b.pos))
+    while len(goals) < n_random:
+        n = 2 + len(goals) % 4
+        g = data.random_goal(rng, n)
+        if all(b.shape in PICKABLE and inside(b) for b in g["blocks"]):
+            goals.append({**g, "id": len(goals)})
+            if not quiet:
+                print(f"goal {len(goals) - 1}: {n} blocks", flush=True)
+    for g in data.load_goals("goals/bridge")[:25 - n_random]:
+        if all(b.shape in PICKABLE and inside(b) for b in g["blocks"]):
+            w = data.World.from_blocks(g["blocks"])
+            goals.append({"id": len(goals), "blocks": g["blocks"], "image": g["image"], "masks": g["masks"]})
+    out = data.save_goal_set(goals, folder)
+    meta = json.loads((out / "goals.json").read_text())
+    meta["source"] = (f"sawyer_sim.make_goals: goals 0-{n_random - 1} from data.random_goal (numpy Generator({seed}), "
+                      f"cubes and rectangles only), then goals/bridge 0-{25 - n_random - 1}")
+    data.write_json(out / "goals.json", meta)
+    return out
+
+
+def frame(img: np.ndarray, ok: bool) -> np.ndarray:
+    img = img.copy()
+    c = (40, 200, 40) if ok else (220, 40, 40)
+    img[:2], img[-2:], img[:, :2], img[:, -2:] = c, c, c, c
+    return img
+
+
+def load_sawyer_goals(cfg: SawyerConfig) -> list[dict]:
+    if not (Path(cfg.goals) / "goals.json").exists():
+        if cfg.goals != "goals/sawyer":
+            raise UserError(f"no goals.json in {cfg.goals}: make the set with `python sawyer_sim.py --make-goals`")
+        make_goals(cfg.goals)
+    goals = data.load_goals(cfg.goals)[: cfg.limit or None]
+    for g in goals:
+        for b in g["blocks"]:
+            if b.shape not in PICKABLE:
+                raise UserError(f"{cfg.goals}, goal {g['id']}: a {b.shape}, which the arm cannot pick "
+                                f"(its parallel gripper holds only {' and '.join(PICKABLE)})")
+    return goals
+
+
+def evaluate(cfg: SawyerConfig) -> dict:
+    """Build every goal; write OUT.json, OUT.png (goal | final camera image) and the frame strip."""
+    t_start = time.time()
+    goals = load_sawyer_goals(cfg)
+    builder = Builder(cfg)
+    prog = data.Progress(len(goals), unit="goals", name="sawyer", every=0.0)
+    results, pics = [], []
+    for j, g in enumerate(goals):
+        r = builder.build(g, np.random.default_rng([cfg.seed, j]), record=j == 0)
+        if j == 0 and r["frames"]:
+            f = r["frames"]
+            pick = np.linspace(0, len(f) - 1, min(12, len(f))).round().astype(int)
+            data.write_png("results/sawyer_strip.png",
+                           data.image_grid([[r["goal_image"]] + [f[i] for i in pick]]).repeat(2, 0).repeat(2, 1))
+        pics.append(np.concatenate([r["goal_image"], frame(r["final_image"], r["success"])], 1))
+        results.append({k: v for k, v in r.items() if k not in ("goal_image", "final_image", "frames")})
+        n_ok = sum(x["success"] for x in results)
+        prog.update(j + 1, built=f"{n_ok}/{j + 1}", segs=f"{r['n_segments']}/{r['n_goal']}",
+                    err=float(min(r["max_error"], 99.0)), s_plan=r["plan_seconds_per_action"])
+    n_ok = sum(r["success"] for r in results)
+    n_act = sum(len(r["actions"]) for r in results)
+    summary = dict(built=n_ok, n=len(results), paper="17/25",
+                   plan_seconds_per_action=sum(r["plan_seconds_per_action"] * len(r["actions"]) for r in results) / max(n_act, 1),
+                   segments_match=sum(r["n_segments"] == r["n_goal"] for r in results),
+                   embedder_loss=[builder.embed_loss[0], builder.embed_loss[-1]] if builder.embed_loss else None,
+                   seconds=time.time() - t_start, config=asdict(cfg), goals=results)
+    data.write_json(cfg.out + ".json", summary)
+    data.write_png(cfg.out + ".png", data.image_grid([pics[i:i + 5] for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
+    print(f"wrote {cfg.out}.json, {cfg.out}.png (goal | final camera image, green = built)"
+          + (", results/sawyer_strip.png" if results else ""))
+    print(f"seconds/planned action {summary['plan_seconds_per_action']:.2f} (CEM {cfg.iters} x {cfg.samples}, "
+          f"{'embedder' if cfg.embedder else 'rendering path'}); segment count right on {summary['segments_match']}/{len(results)} goals; "
+          f"{summary['seconds']:.0f}s in all")
+    print(f"sawyer built {n_ok}/{len(results)}")
+    return summary
+
+
+def true_actions(cfg: SawyerConfig) -> dict:
+    """Pick and place alone: every goal's blocks, bottom up, at their true poses (data.true_action).
+    Counts the placements that come to rest within ``place_tol`` (max over x, y, z) of the target."""
+    goals = load_sawyer_goals(cfg)
+    w = SawyerWorld(6)
+    errs, built = [], 0
+    t0 = time.time()
+    for g in goals:
+        w.reset([])
+        for b in sorted(g["blocks"], key=lambda b: b.pos[2]):
+            r = w.pick_and_place(data.true_action(b))
+            errs.append(float(np.abs(r["rest"].pos - b.pos).max()))
+        import plan
+        built += plan.score_build(g["blocks"], w.blocks(), cfg.threshold)["success"]
+    ok = sum(e < cfg.place_tol for e in errs)
+    out = dict(placements=len(errs), within_tol=ok, tol=cfg.place_tol, median_error=float(np.median(errs)),
+               goals_built=built, n_goals=len(goals), seconds_per_pick_and_place=(time.time() - t0) / max(len(errs), 1),
+               errors=errs)
+    data.write_json("results/sawyer_true_actions.json", out)
+    print(f"pick and place with the true actions: {ok}/{len(errs)} blocks within {cfg.place_tol} of their target "
+          f"(median error {out['median_error']:.3f}); goals built {built}/{len(goals)}; "
+          f"{out['seconds_per_pick_and_place']:.2f}s per pick and place")
+    return out
+
+
+def main(argv=None):
+    cfg = data.cli(SawyerConfig, PRESETS, argv, description=__doc__.split("\n")[0])
+    if cfg.iters < 1 or cfg.samples < 2 or not 0 < cfg.extra_frac <= 1:
+        raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
+    if cfg.make_goals:
+        print(f"wrote {make_goals(cfg.goals)}")
+    elif cfg.true_actions:
+        true_actions(cfg)
+    elif cfg.eval:
+        evaluate(cfg)
+    else:
+        raise UserError("nothing to do: use --eval, --true-actions or --make-goals (see --help)")
+
+
+if __name__ == "__main__":
+    data.main_guard(main)
