@@ -926,29 +926,34 @@ class Builder:
 # ----------------------------------------------------------------------------------------------
 # Goals, evaluation, pick and place alone
 # ----------------------------------------------------------------------------------------------
-def make_goals(folder: str = "goals/sawyer", n_random: int = 20, seed: int = 2019, quiet: bool = False) -> Path:
+def make_goals(folder: str = "goals/sawyer", n_random: int = 15, seed: int = 2019, quiet: bool = False) -> Path:
     """25 goals of cubes and rectangles, 2 to 5 blocks: ``n_random`` from data.random_goal (numpy
-    Generator(seed); structures with a pyramid or a block outside WORKSPACE are drawn again),
-    block counts 2, 3, 4, 5 in turn, then the shared bridge goals 0-4 (5 blocks, only cubes and
-    rectangles).  Written as a goal set (goals.json, <id>.png = the training camera, masks.npz)."""
+    Generator(seed), block counts 2, 3, 4, 5 in turn; a structure with a block outside WORKSPACE
+    is drawn again), then the shared bridge goals (5 blocks, cubes and rectangles only).  Written
+    as a goal set (goals.json, <id>.png = the training camera's image, masks.npz)."""
     rng = np.random.default_rng(seed)
     goals = []
     inside = lambda b: all(WORKSPACE[k][0] - 1e-6 <= v <= WORKSPACE[k][1] + 1e-6 for k, v in zip("xyz", b.pos))
-    while len(goals) < n_random:
-        n = 2 + len(goals) % 4
-        g = data.random_goal(rng, n)
-        if all(b.shape in PICKABLE and inside(b) for b in g["blocks"]):
-            goals.append({**g, "id": len(goals)})
-            if not quiet:
-                print(f"goal {len(goals) - 1}: {n} blocks", flush=True)
-    for g in data.load_goals("goals/bridge")[:25 - n_random]:
-        if all(b.shape in PICKABLE and inside(b) for b in g["blocks"]):
-            w = data.World.from_blocks(g["blocks"])
+    shapes = data.SHAPES
+    data.SHAPES = PICKABLE  # random_goal draws each block's shape from data.SHAPES: give it the two the arm picks
+    try:
+        while len(goals) < n_random:
+            n = 2 + len(goals) % 4
+            g = data.random_goal(rng, n)
+            if all(b.shape in PICKABLE and inside(b) for b in g["blocks"]):
+                goals.append({**g, "id": len(goals)})
+                if not quiet:
+                    print(f"goal {len(goals) - 1}: {n} blocks", flush=True)
+    finally:
+        data.SHAPES = shapes
+        data.scene_world.__defaults__[-1].clear()  # its cached worlds were made with the two shapes only
+    for g in data.load_goals("goals/bridge"):
+        if len(goals) < 25 and all(b.shape in PICKABLE and inside(b) for b in g["blocks"]):
             goals.append({"id": len(goals), "blocks": g["blocks"], "image": g["image"], "masks": g["masks"]})
     out = data.save_goal_set(goals, folder)
     meta = json.loads((out / "goals.json").read_text())
     meta["source"] = (f"sawyer_sim.make_goals: goals 0-{n_random - 1} from data.random_goal (numpy Generator({seed}), "
-                      f"cubes and rectangles only), then goals/bridge 0-{25 - n_random - 1}")
+                      f"cubes and rectangles only), goals {n_random}-{len(goals) - 1} = goals/bridge (the public towers)")
     data.write_json(out / "goals.json", meta)
     return out
 
