@@ -578,3 +578,71 @@ def test_cli_end_to_end_writes_results_and_the_last_line(tmp_path, capsys):
     r = json.loads((out / "air-cube" / "0.json").read_text())
     assert {"success", "errors", "built", "actions", "seconds_per_action"} <= set(r) and len(r["built"]) == 1
     assert (out / "air-cube.png").exists() and (out / "summary.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# The simulated Sawyer (issue 10: sawyer_sim.py)
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sawyer():
+    import sawyer_sim
+    w = sawyer_sim.SawyerWorld(1)
+    w.reset([])
+    yield sawyer_sim, w
+    w.close()
+
+
+def test_sawyer_ik_reaches_a_target(sawyer):
+    S, w = sawyer
+    for p, yaw in (([0.8, -0.2, 0.5], 0.3), ([-1.5, -0.4, 2.0], -0.6)):
+        q = w.solve_ik(p, yaw, q0=w.q_home)
+        w.set_arm(q, S.OPEN)
+        pos, R = w.tool()
+        assert np.linalg.norm(pos - p) < 0.01, pos  # the tool point is where it was asked
+        np.testing.assert_allclose(R, w.target_rot(yaw), atol=0.02)  # hand down, turned to yaw
+    w.home()
+
+
+def test_sawyer_colour_filter_recovers_a_rendered_block(sawyer):
+    S, w = sawyer
+    w.reset([Block("cube", [0.3, -0.2, -0.1], data.yaw_quat(0.4), [0.9, 0.3, 0.2])])
+    img, (true,) = w.camera(), w.camera_masks()
+    segs, masks = S.segment(img, S.SegConfig(nn_masks=False), None)
+    iou = max((m & true).sum() / (m | true).sum() for m in masks)
+    assert iou > 0.85, iou
+    assert len(masks) == 1  # the grey arm, floor and shadows are not blocks
+    assert np.ptp(segs[0][masks[0]], axis=0).max() == 0  # mean-colour fill: one colour inside the segment
+
+
+def test_sawyer_embedder_training_lowers_its_loss():
+    import sawyer_sim as S
+    rng = np.random.default_rng(0)
+    a = np.zeros((300, 8))
+    a[:, 0] = rng.integers(0, 2, 300)
+    a[:, 1:4] = rng.uniform([-1.7, -0.5, -0.1], [1.7, 0.0, 2.5], (300, 3))
+    a[:, 5:8] = rng.uniform(0, 1, (300, 3))
+    o = S.features(a) @ torch.as_tensor(rng.normal(size=(10, 16)), dtype=torch.float32)  # a smooth target
+    f, losses = S.train_embedder(a, o, seconds=20, steps=400, quiet=True)
+    assert losses[-1] < 0.2 * losses[0], losses
+    assert tuple(f(a[:5]).shape) == (5, 16)
+
+
+def test_sawyer_pick_and_place_puts_a_cube_within_tolerance(sawyer):
+    S, w = sawyer
+    w.reset([])
+    a = np.array([0, 0.4, -0.25, -0.1, 0.3, 0.2, 0.8, 0.3])
+    r = w.pick_and_place(a)
+    assert r["grasped"]  # it left the supply area in the gripper (friction, no weld)
+    assert np.abs(r["rest"].pos - a[1:4]).max() < 0.1, r["rest"].pos
+
+
+def test_sawyer_refuses_unreachable_actions_and_unpickable_shapes(sawyer, tmp_path):
+    S, w = sawyer
+    with pytest.raises(UserError, match="workspace"):
+        w.check_action(np.array([0, 2.6, -0.2, 0.5, 0, 1, 0, 0]))  # beyond x = 1.75
+    with pytest.raises(UserError, match="cannot pick a tetrahedron"):
+        w.check_action(np.array([2, 0.0, -0.2, 0.5, 0, 1, 0, 0]))
+    with pytest.raises(UserError, match="cannot reach"):
+        w.solve_ik([0.0, 4.0, 1.0], 0.0)
+    code, out = run("sawyer_sim.py", "--eval", "--goals", str(GOALS / "pyramid"), "--limit", "1")
+    assert code == 2 and "error:" in out and "cannot pick" in out, out
