@@ -12,7 +12,6 @@ import pytest
 import torch
 
 import data
-import experiments
 import perceive
 import plan
 import train
@@ -487,7 +486,7 @@ def test_diagnose_scores_every_step_of_the_true_build(tmp_path):
     train.export_weights(_tiny_model(), train.TrainConfig(D=16, percept_width=4, physics_hidden=32, render_width=4), ckpt)
     cfg = plan.PlanConfig(checkpoint=str(ckpt), goals=str(GOALS / "bridge"), limit=1, iters=1, samples=8,
                           out=str(tmp_path / "diag"))
-    blame = experiments.diagnose(cfg)
+    blame = plan.diagnose(cfg)
     steps = json.loads((tmp_path / "diag/diagnose.json").read_text())["steps"]
     assert len(steps) == 5 and [s["step"] for s in steps] == [0, 1, 2, 3, 4]  # one per goal block, bottom up
     assert all(s["d_true"] > 0 for s in steps)  # our render of a true action is not the goal png's pixels

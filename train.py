@@ -188,7 +188,7 @@ def load_model(path, device: str = "cpu") -> O2P2:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise UserError(f"{path} is not a torch checkpoint ({type(e).__name__}): train one with `python train.py --tiny`")
+        raise UserError(f"{path} is not an O2P2 checkpoint (not a torch file: {type(e).__name__}); train one with `python train.py --tiny`")
     lacking = sorted(set(ck.get("model_config", {})) - set(MODEL_FIELDS)) if isinstance(ck, dict) else []
     if lacking:
         raise UserError(f"{path} was trained with model flags this code lacks ({', '.join(lacking)}): "
