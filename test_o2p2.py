@@ -643,5 +643,5 @@ def test_sawyer_refuses_unreachable_actions_and_unpickable_shapes(sawyer, tmp_pa
         w.check_action(np.array([2, 0.0, -0.2, 0.5, 0, 1, 0, 0]))
     with pytest.raises(UserError, match="cannot reach"):
         w.solve_ik([0.0, 4.0, 1.0], 0.0)
-    code, out = run("sawyer_sim.py", "--eval", "--goals", str(GOALS / "pyramid"), "--limit", "1")
+    code, out = run("sawyer_sim.py", "--eval", "--goals", str(GOALS / "three-shapes"), "--limit", "1")  # it has a pyramid
     assert code == 2 and "error:" in out and "cannot pick" in out, out
