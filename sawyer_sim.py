@@ -456,7 +456,7 @@ class SawyerWorld(World):
                             f"{' and '.join(PICKABLE)} (a pyramid has no two parallel faces)")
         for name, v in zip(("x", "y", "z"), a[1:4]):
             lo, hi = WORKSPACE[name]
-            if not lo - 1e-6 <= v <= hi + 1e-6:
+            if not lo - 0.01 <= v <= hi + 0.01:  # a block at rest sits ~1e-3 below its nominal height
                 raise UserError(f"action {name} = {v:.3f} is outside the arm's workspace [{lo}, {hi}] "
                                 f"(WORKSPACE in sawyer_sim.py)")
 
@@ -933,7 +933,7 @@ def make_goals(folder: str = "goals/sawyer", n_random: int = 15, seed: int = 201
     as a goal set (goals.json, <id>.png = the training camera's image, masks.npz)."""
     rng = np.random.default_rng(seed)
     goals = []
-    inside = lambda b: all(WORKSPACE[k][0] - 1e-6 <= v <= WORKSPACE[k][1] + 1e-6 for k, v in zip("xyz", b.pos))
+    inside = lambda b: all(WORKSPACE[k][0] - 0.01 <= v <= WORKSPACE[k][1] + 0.01 for k, v in zip("xyz", b.pos))  # resting blocks sink ~1e-3
     shapes = data.SHAPES
     data.SHAPES = PICKABLE  # random_goal draws each block's shape from data.SHAPES: give it the two the arm picks
     try:
