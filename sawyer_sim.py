@@ -9,8 +9,7 @@ places them, watched by a camera whose images differ from the training renders.
 
 The arm (``arm_xml``).  Primitive geoms with Sawyer's link proportions (its URDF: shoulder 0.317 m
 above the base and 0.081 m forward, upper arm 0.40 m, forearm 0.40 m, wrist-to-flange 0.17 m),
-scaled by ``SCALE`` = 4 so that it reaches the block world (whose blocks are 0.8 units wide; a real
-Sawyer is 25 times the size of a 5 cm wooden block, this one 8 times).  Joints j0..j6 = base yaw,
+scaled by ``SCALE`` = 5 so that it reaches the block world (whose blocks are 0.8 units wide).  Joints j0..j6 = base yaw,
 shoulder pitch, upper-arm roll, elbow pitch, forearm roll, wrist pitch, hand roll, as on Sawyer;
 position servos on every joint, gravity compensation on the links.  The gripper: two box fingers
 on slide joints, position servos with a force limit; the block is held by friction only (no weld).

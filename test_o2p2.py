@@ -505,6 +505,18 @@ def test_oracle_objects_builds_a_one_block_goal():
     assert r["max_error"] < 0.1
 
 
+def test_shipped_default_checkpoint_builds_a_one_block_goal():
+    """The weights plan.py loads by default, through one step of Algorithm 1 (one block, so one step)."""
+    cfg = plan.PlanConfig(iters=2, samples=150, threads=1)
+    model = train.load_model(cfg.checkpoint)  # the shipped default loads
+    goal = {"id": "one", "blocks": [Block("cube", [-0.5, -0.25, -0.1], data.yaw_quat(0.3), [0.9, 0.3, 0.1])],
+            "image": None, "masks": None}  # rendered from its state
+    ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(model, True), plan.ActionRenderer())
+    steps = ep.run()
+    r = plan.score_build(goal["blocks"], ep.placed)
+    assert len(steps) == 1 and r["success"], r
+
+
 # -- bad input ---------------------------------------------------------------------------------------
 def test_unknown_method_lists_the_valid_ones():
     with pytest.raises(UserError, match="oracle-objects"):
