@@ -108,7 +108,7 @@ class TrainConfig:
     steps: int = 20000
     "training steps (stops earlier at --minutes)"
     minutes: float = 0.0
-    "training-time budget of the whole run, resumes included; 0 = none.  It also sets the lr schedule"
+    "wall-clock budget of the whole run (steps and evaluations), resumes included; 0 = none.  It also sets the lr schedule"
     vgg: str = "auto"
     "VGG16 weights file (torchvision layout), 'download' (torch.hub), 'none' (L2 only) or 'auto' (../shared/vgg, else download, else none)"
     vgg_weight: float = 0.1
@@ -126,7 +126,7 @@ class TrainConfig:
     eval_every: int = 500
     "steps between held-out evaluations (logged to metrics.jsonl; best.pt keeps the best)"
     init: str = ""
-    "start from these exported weights (e.g. results/o2p2_pretrained.pt) with a new optimiser"
+    "start from these exported weights (e.g. results/o2p2_medium.pt) with a new optimiser"
     probe: str = ""
     "instead of training: print the probe and heldout lines of this checkpoint on --data's held-out pairs"
     export: str = ""
@@ -184,7 +184,7 @@ def load_model(path, device: str = "cpu") -> O2P2:
     path = Path(path)
     if not path.exists():
         raise UserError(f"no checkpoint at {path}: train one with `python train.py --tiny` "
-                        f"(runs/tiny/ckpt.pt) or use results/o2p2_pretrained.pt")
+                        f"(runs/tiny/ckpt.pt) or use results/o2p2_medium.pt")
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
@@ -602,7 +602,9 @@ def train(cfg: TrainConfig) -> dict:
         save_checkpoint(ckpt_path, model, opt, cfg, **st)
 
     def held_out_eval():
+        t_eval = time.time()
         m = evaluate(model, pairs, held_idx, device, precision)
+        st["seconds"] += time.time() - t_eval  # the budget (and the progress line's ETA) counts evaluations too
         st["evals"].append(dict(step=st["step"], seconds=round(st["seconds"], 1), **m))
         log.write(json.dumps(dict(eval=st["evals"][-1])) + "\n")
         print(f"eval step {st['step']}  " + report(m).replace("\n", "  |  "))
