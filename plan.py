@@ -1,10 +1,10 @@
 """plan.py -- planning with the learned model: build goal towers (O2P2, Janner et al. ICLR 2019,
 Sections 2.5, 4.2 and 4.3, Algorithm 1), and score the builds as Table 1 does.
 
-    python plan.py --goals goals/pyramid --limit 3                  # ours, results/o2p2_pretrained.pt
+    python plan.py --goals goals/pyramid --limit 3                  # ours, results/o2p2_medium.pt
     python plan.py --method oracle-objects --goals goals --limit 3   # every set, 3 goals each
     python plan.py --table --goals goals --limit 5                  # Table 1 -> results/table1.md
-    python plan.py --figures                                        # Figs. 6, 7, 9 -> results/fig*.png
+    python plan.py --figures                                        # Figs. 6-9 -> results/fig*.png
     python plan.py --diagnose --goals goals --limit 2               # who is to blame: perception, physics, sampling
     python plan.py --method oracle-objects --goals random:5         # 5 random stable structures (data.random_goal)
 
@@ -59,8 +59,8 @@ A_SHAPE, A_X, A_Y, A_Z, A_YAW, A_RGB = 0, 1, 2, 3, 4, slice(5, 8)  # columns of 
 class PlanConfig:
     """Build goal towers with Algorithm 1 + CEM and score them."""
     mode: str = "build"
-    "build | table (Table 1 -> --table-out) | figures (Figs. 6, 7, 9 -> results/) | diagnose; --table etc. are short for it"
-    checkpoint: str = "results/o2p2_pretrained.pt"
+    "build | table (Table 1 -> --table-out) | figures (Figs. 6-9 -> results/) | diagnose; --table etc. are short for it"
+    checkpoint: str = "results/o2p2_medium.pt"
     "trained O2P2 weights (train.load_model); the oracle methods do not need them"
     goals: str = "goals/pyramid"
     "a goal set (goals.json, <id>.png, masks.npz), a folder of sets, or random:K (K random structures, saved under OUT)"
@@ -705,7 +705,7 @@ def diagnose(cfg: PlanConfig) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# Figures (Figs. 6, 7 and 9), numpy only
+# Figures (Figs. 6, 7, 8 and 9), numpy only
 # ----------------------------------------------------------------------------------------------
 _CMAP = np.array([(0, 0, 4), (40, 11, 84), (101, 21, 110), (159, 42, 99), (212, 72, 66), (245, 125, 21),
                   (250, 193, 39), (252, 255, 164)], float)  # inferno-like, low -> high
@@ -868,6 +868,20 @@ def figure_stabilise(cfg: PlanConfig, learned: Learned, renderer: ActionRenderer
     return data.image_grid([row])
 
 
+def occluded_goal(sets: dict) -> dict:
+    """For Fig. 8: the goal (of the tower sets) whose bottom block is most hidden in its image:
+    the fewest visible pixels, as a share of the block's pixels when it is seen alone."""
+    best, best_share = None, 2.0
+    for name in ("stacked", "bridge", "double-bridge", "three-shapes"):
+        for g in data.load_goals(sets[name]) if name in sets else []:
+            k = int(np.argmin([b.pos[2] for b in g["blocks"]]))  # the bottom block
+            alone = World.from_blocks([g["blocks"][k]]).masks()[0].sum()
+            share = g["masks"][k].sum() / max(alone, 1)
+            if share < best_share:
+                best, best_share = g, share
+    return best
+
+
 def figures(cfg: PlanConfig) -> None:
     sets = {s.name: s for s in data.goal_sets(cfg.figure_goals)}
     if "pyramid" not in sets or "air-cube" not in sets:
@@ -880,6 +894,7 @@ def figures(cfg: PlanConfig) -> None:
     out = Path("results")
     jobs = [("fig7_heatmaps.png", lambda: figure_heatmaps(cfg, model, goal, renderer)),
             ("fig6_trajectory.png", lambda: figure_trajectory(cfg, learned, goal, renderer)),
+            ("fig8_occluded.png", lambda: figure_heatmaps(cfg, model, occluded_goal(sets), renderer)),
             ("fig9a_tallest.png", lambda: figure_tallest(cfg, learned, renderer)),
             ("fig9b_stabilise.png", lambda: figure_stabilise(cfg, learned, renderer, sets["air-cube"]))]
     for name, fn in jobs:

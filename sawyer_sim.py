@@ -754,7 +754,7 @@ class SawyerConfig:
     "instead of planning: pick and place every goal block at its true pose; how often within --place-tol"
     make_goals: bool = False
     "(re)write the goal set --goals: 20 random stable structures (seed 2019) + 5 bridge goals"
-    checkpoint: str = "results/o2p2_pretrained.pt"
+    checkpoint: str = "results/o2p2_medium.pt"
     "trained O2P2 weights (train.load_model)"
     goals: str = "goals/sawyer"
     "the goal set (made with --make-goals if missing)"
