@@ -115,7 +115,7 @@ class PlanConfig:
     table_out: str = "results/table1.md"
     "with --table: where the markdown table goes"
     table_sets: str = ""
-    "sets for --table, comma-separated names (empty = every set under --goals but air-*)"
+    "sets for --table, comma-separated names (empty = the six tower sets of Table 1 found under --goals)"
     figure_goals: str = "goals"
     "folder holding the pyramid and air-cube sets, for --figures"
 
@@ -597,6 +597,7 @@ def accuracy_curve(results: list[dict], thresholds=THRESHOLDS) -> list[tuple[flo
 # ==============================================================================================
 TABLE_NAMES = {"nophysics": "No physics", "ours": "Ours", "oracle-pixels": "Oracle (pixels)",
                "oracle-objects": "Oracle (objects)"}
+TABLE1_SETS = ("bridge", "double-bridge", "pyramid", "spike", "stacked", "three-shapes")  # not air-*, not sawyer
 PAPER_TABLE1 = {"nophysics": 0, "savp": 24, "ours": 76, "oracle-pixels": 71, "oracle-objects": 92}
 
 
@@ -616,7 +617,7 @@ def table(cfg: PlanConfig, path: str = "") -> str:
             raise UserError(f"--table-sets {cfg.table_sets}: not all found under {cfg.goals} "
                             f"(there: {', '.join(s.name for s in all_sets)})")
     else:
-        sets = [s for s in all_sets if not s.name.startswith("air-")] or all_sets
+        sets = [s for s in all_sets if s.name in TABLE1_SETS] or all_sets  # the paper's six tower sets
     cells, per_set = {}, {}
     for m in methods:
         acc = []
