@@ -1,6 +1,6 @@
 """test_o2p2.py -- smoke tests that fail when the world or the model is wrong.
 
-    pytest            # these tests plus every module's doctests (pytest.ini), a few minutes on 2 cores
+    python -m pytest -q   # these tests, every module's doctests and the assignments' checkers (pytest.ini); the time is in the README
 """
 import json
 import subprocess
