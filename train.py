@@ -135,8 +135,6 @@ class TrainConfig:
     "generate --data (tiny preset) when it is missing"
     bench: int = 0
     "instead of training: time this many steps of the fp32 path and of the fast path, and the bf16 matmul rate"
-    compile: bool = False
-    "torch.compile the model (see the README for what it gave here)"
 
 
 PRESETS = {
@@ -586,8 +584,6 @@ def train(cfg: TrainConfig) -> dict:
             init_from(model, cfg, cfg.init)
             print(f"initialised from {cfg.init}, with a new optimiser")
         st["sigma2"] = vgg_scale(vgg, images(pairs.I1[train_idx[:64]]).to(device))  # sigma2 = mean(phi(I_ref)^2)
-    if cfg.compile:
-        model = torch.compile(model)
     data.write_json(out / "config.json", asdict(cfg))
     n_params = sum(p.numel() for p in model.parameters())
     print(f"training on {len(train_idx)} pairs ({len(held_idx)} held out), {n_params:,} parameters, device {device}, "
