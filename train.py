@@ -177,23 +177,30 @@ def model_config(cfg: TrainConfig) -> dict:
     return {k: getattr(cfg, k) for k in MODEL_FIELDS}
 
 
-def load_model(path, device: str = "cpu") -> O2P2:
-    """A trained O2P2 from a checkpoint (ckpt.pt) or exported weights (float16 is fine)."""
+def read_weights(path, what: str = "checkpoint") -> dict:
+    """The dict saved by save_checkpoint or export_weights, with a clear error for anything else."""
     path = Path(path)
     if not path.exists():
-        raise UserError(f"no checkpoint at {path}: train one with `python train.py --tiny` "
+        raise UserError(f"no {what} at {path}: train one with `python train.py --tiny` "
                         f"(runs/tiny/ckpt.pt) or use results/o2p2_medium.pt")
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise UserError(f"{path} is not an O2P2 checkpoint (not a torch file: {type(e).__name__}); train one with `python train.py --tiny`")
-    lacking = sorted(set(ck.get("model_config", {})) - set(MODEL_FIELDS)) if isinstance(ck, dict) else []
+    if not isinstance(ck, dict) or "model_config" not in ck or "model" not in ck:
+        raise UserError(f"{path} is not an O2P2 checkpoint this code can load (no model_config or model)")
+    lacking = sorted(set(ck["model_config"]) - set(MODEL_FIELDS))
     if lacking:
         raise UserError(f"{path} was trained with model flags this code lacks ({', '.join(lacking)}): "
                         f"load it with the version of train.py that wrote it, or retrain")
+    return ck
+
+
+def load_model(path, device: str = "cpu") -> O2P2:
+    """A trained O2P2 from a checkpoint (ckpt.pt) or exported weights (float16 is fine)."""
+    ck = read_weights(path)
     try:
-        cfg = TrainConfig(**ck["model_config"])
-        model = O2P2(cfg)
+        model = O2P2(TrainConfig(**ck["model_config"]))
         model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
     except Exception as e:
         raise UserError(f"{path} is not an O2P2 checkpoint this code can load ({type(e).__name__}: "
@@ -483,13 +490,10 @@ def lr_at(cfg: TrainConfig, step: int, seconds: float) -> float:
 
 
 def clip_per_module(model: O2P2, max_norm: float) -> dict:
-    """Clip each module's gradient norm on its own; returns the norms before clipping."""
-    norms = {}
-    for name in ("percept", "physics", "render"):
-        params = list(getattr(model, name).parameters())
-        norms[f"g_{name}"] = (torch.nn.utils.clip_grad_norm_(params, max_norm) if max_norm > 0 else
-                              torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params if p.grad is not None])))
-    return {k: float(v) for k, v in norms.items()}
+    """Clip each module's gradient norm on its own (max_norm 0: no clipping); returns the norms before clipping."""
+    limit = max_norm if max_norm > 0 else math.inf
+    return {f"g_{name}": float(torch.nn.utils.clip_grad_norm_(getattr(model, name).parameters(), limit))
+            for name in ("percept", "physics", "render")}
 
 
 def train_step(model: O2P2, opt, b: dict, vgg, sigma2: float, cfg: TrainConfig, device, precision: str) -> dict:
@@ -523,11 +527,7 @@ def export_weights(model: O2P2, cfg: TrainConfig, path) -> None:
 
 def init_from(model: O2P2, cfg: TrainConfig, path: str) -> None:
     """--init: copy exported (or checkpoint) weights into ``model``; the sizes must match."""
-    if not Path(path).exists():
-        raise UserError(f"--init {path}: no such file; pass exported weights such as results/o2p2_medium.pt")
-    ck = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ck, dict) or "model_config" not in ck:
-        raise UserError(f"--init {path} holds no O2P2 weights (no model_config)")
+    ck = read_weights(path, "weights for --init")
     if ck["model_config"] != model_config(cfg):
         flags = " ".join(f"--{k} {v}" for k, v in ck["model_config"].items())
         raise UserError(f"--init {path} has model config {ck['model_config']}, this run has {model_config(cfg)}: "
@@ -692,7 +692,7 @@ def bench(cfg: TrainConfig) -> None:
     valid[:, -1] = False
     b = dict(S0=torch.rand(B, data.K, 3, 64, 64, device=device), valid=valid,
              I0=torch.rand(B, 3, 64, 64, device=device), I1=torch.rand(B, 3, 64, 64, device=device))
-    times = {}
+    times, vgg_pairs = {}, "off" if vgg is None else f"on {cfg.vgg_batch or 'all'} pairs"
     for name, prec in [("fp32", "fp32"), ("fast", precision)]:
         torch.manual_seed(cfg.seed)
         model = O2P2(cfg).to(device)
@@ -703,7 +703,7 @@ def bench(cfg: TrainConfig) -> None:
             train_step(model, opt, b, vgg, 1.0, cfg, device, prec)
         times[name] = (time.time() - t0) / cfg.bench
         print(f"bench {name:5s} ({prec})  batch {B}  {times[name]:.3f} s/step  {B / times[name]:.1f} pairs/s  "
-              f"threads {cfg.threads}  device {device}  VGG {'on all pairs' if vgg is not None and not cfg.vgg_batch else cfg.vgg_batch if vgg is not None else 'off'}")
+              f"threads {cfg.threads}  device {device}  VGG {vgg_pairs}")
     a = torch.randn(4096, 4096, device=device, dtype=torch.bfloat16)
     a @ a
     t0, reps = time.time(), 5
