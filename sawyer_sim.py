@@ -86,6 +86,7 @@ import torch
 
 import data
 import mujoco  # after data: data sets MUJOCO_GL
+import plan  # Algorithm 1, CEM, the metric, the learned model's calls
 from data import SHAPES, Block, UserError, World
 
 SCALE = 5.0  # the arm is Sawyer x 5
@@ -831,7 +832,6 @@ class Builder:
     """Everything one evaluation shares: the model, the arm's world, the mask index, the embedder."""
 
     def __init__(self, cfg: SawyerConfig, quiet: bool = False):
-        import plan
         import train
         self.plan, self.cfg = plan, cfg
         torch.set_num_threads(cfg.threads)
@@ -957,13 +957,6 @@ def make_goals(folder: str = "goals/sawyer", n_random: int = 15, seed: int = 201
     return out
 
 
-def frame(img: np.ndarray, ok: bool) -> np.ndarray:
-    img = img.copy()
-    c = (40, 200, 40) if ok else (220, 40, 40)
-    img[:2], img[-2:], img[:, :2], img[:, -2:] = c, c, c, c
-    return img
-
-
 def load_sawyer_goals(cfg: SawyerConfig) -> list[dict]:
     if not (Path(cfg.goals) / "goals.json").exists():
         if cfg.goals != "goals/sawyer":
@@ -992,7 +985,7 @@ def evaluate(cfg: SawyerConfig) -> dict:
             pick = np.linspace(0, len(f) - 1, min(12, len(f))).round().astype(int)
             data.write_png("results/sawyer_strip.png",
                            data.image_grid([[r["goal_image"]] + [f[i] for i in pick]]).repeat(2, 0).repeat(2, 1))
-        pics.append(np.concatenate([r["goal_image"], frame(r["final_image"], r["success"])], 1))
+        pics.append(np.concatenate([r["goal_image"], plan.frame(r["final_image"], r["success"])], 1))
         results.append({k: v for k, v in r.items() if k not in ("goal_image", "final_image", "frames")})
         n_ok = sum(x["success"] for x in results)
         prog.update(j + 1, built=f"{n_ok}/{j + 1}", segs=f"{r['n_segments']}/{r['n_goal']}",
@@ -1027,7 +1020,6 @@ def true_actions(cfg: SawyerConfig) -> dict:
         for b in sorted(g["blocks"], key=lambda b: b.pos[2]):
             r = w.pick_and_place(data.true_action(b))
             errs.append(float(np.abs(r["rest"].pos - b.pos).max()))
-        import plan
         built += plan.score_build(g["blocks"], w.blocks(), cfg.threshold)["success"]
     ok = sum(e < cfg.place_tol for e in errs)
     out = dict(placements=len(errs), within_tol=ok, tol=cfg.place_tol, median_error=float(np.median(errs)),
