@@ -63,12 +63,21 @@ class Perception(nn.Module):
         self.fc = nn.Linear(c[4] * 4 * 4, D)
         self.D = D
 
-    def forward(self, S: torch.Tensor) -> torch.Tensor:
+    def forward(self, S: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """``valid`` (B, N), when given, says which segments are real: only those are encoded, and the
+        padded slots of O are zeros (no module reads them: f_physics and f_render mask them out).
+
+        >>> f_percept = Perception(D=4, width=2); S = torch.rand(1, 3, 3, 64, 64)
+        >>> valid = torch.tensor([[True, True, False]])
+        >>> O = f_percept(S, valid); torch.allclose(O[:, :2], f_percept(S)[:, :2], atol=1e-6), O[0, 2].abs().sum().item()
+        (True, 0.0)
+        """
         B, N = S.shape[:2]
-        x = S.reshape(B * N, *S.shape[2:])  # (B*N, 3, H, W)
-        x = self.conv(x)  # (B*N, 8w, 4, 4)
-        o = self.fc(x.flatten(1))  # (B*N, D): o_k = f_percept(s_k), each segment on its own
-        return o.reshape(B, N, self.D)  # (B, N, D) = O
+        if valid is None:
+            valid = torch.ones(B, N, dtype=torch.bool, device=S.device)
+        x = self.conv(S[valid])  # (V, 8w, 4, 4): the V real segments, each on its own
+        o = self.fc(x.flatten(1))  # (V, D): o_k = f_percept(s_k)
+        return o.new_zeros(B, N, self.D).index_put((valid,), o)  # (B, N, D) = O, padded slots 0
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 trained jointly on predicting I1 from the segments of I0.
 
     python train.py --tiny       # makes data/tiny if missing, trains ~4 min on 2 cores, runs/tiny/
+    python train.py              # the default: medium sizes on data/train, 90 min budget on 2 cores, runs/default/
     python train.py --paper      # appendix sizes on data/train, 90 min budget, runs/paper/
 
 The losses of Sec. 2.4, with L2 the mean squared pixel error and L_VGG the mean squared error
@@ -70,8 +71,6 @@ from perceive import Perception, images, segments
 from physics import Physics
 from render import Renderer
 
-# The workplace copy of ImageNet VGG16 (its file holds conv1_1..conv3_3; the loss reads only up to relu2_2)
-DEFAULT_VGG = str(Path(__file__).resolve().parent.parent / "shared/vgg/vgg16_imagenet_features_relu3_3.pth")
 VGG_URL = "https://download.pytorch.org/models/vgg16-397923af.pth"  # torchvision's published weights
 MODEL_FIELDS = ("D", "percept_width", "physics_hidden", "render_width")  # what a checkpoint must match
 
@@ -85,13 +84,13 @@ class TrainConfig:
     "run folder: ckpt.pt, config.json, metrics.jsonl, grid.png, loss.png"
     heldout: int = 500
     "last pairs of the dataset kept out of training for evaluation"
-    D: int = 256
-    "object vector size"
-    percept_width: int = 32
+    D: int = 128
+    "object vector size (paper 256; --paper)"
+    percept_width: int = 16
     "perception channels are {1, 2, 4, 8} x this (paper: 32 -> 32, 64, 128, 256)"
-    physics_hidden: int = 512
+    physics_hidden: int = 256
     "hidden size of f_trans and f_interact (paper 512)"
-    render_width: int = 32
+    render_width: int = 16
     "decoder channels are {4, 2, 1} x this (paper: 32 -> 128, 64, 32)"
     batch: int = 32
     "pairs per step"
@@ -105,16 +104,18 @@ class TrainConfig:
     "max gradient norm, per module (f_percept, f_physics, f_render); 0 = no clipping"
     precision: str = "auto"
     "bf16 (autocast; fp32 weights, Adam and losses), fp32, or auto (bf16 where the hardware has fast bf16)"
-    steps: int = 20000
+    steps: int = 200000
     "training steps (stops earlier at --minutes)"
-    minutes: float = 0.0
+    minutes: float = 90.0
     "wall-clock budget of the whole run (steps and evaluations), resumes included; 0 = none.  It also sets the lr schedule"
     vgg: str = "auto"
-    "VGG16 weights file (torchvision layout), 'download' (torch.hub), 'none' (L2 only) or 'auto' (../shared/vgg, else download, else none)"
+    "VGG16 weights file (torchvision layout), 'download' (torch.hub), 'none' (L2 only) or 'auto' (torch's hub cache, else download, else none)"
     vgg_weight: float = 0.1
     "weight w_VGG of the normalised L_VGG beside L2 (see the docstring; paper: 1 on raw features)"
-    vgg_batch: int = 0
-    "pairs per step that L_VGG is computed on; 0 = all (the paper's form)"
+    vgg_batch: int = 8
+    "pairs per step that L_VGG is computed on; 0 = all (the paper's form, --paper)"
+    latent_weight: float = 0.0
+    "weight of a latent-consistency term on the held block, ||o_bar_0 - sg(f_percept(s1_0))||^2 / D (not in the paper; 0 = off)"
     seed: int = 0
     "seeds python, numpy, torch and the tiny dataset"
     device: str = "cpu"
@@ -123,27 +124,24 @@ class TrainConfig:
     "torch CPU threads (one per core; more threads contend)"
     save_every: float = 120.0
     "seconds between checkpoints"
+    snapshot_every: float = 0.0
+    "minutes of training between candidate snapshots (float16 weights in OUT/snapshots/, for choosing by planning); 0 = none"
     eval_every: int = 500
     "steps between held-out evaluations (logged to metrics.jsonl; best.pt keeps the best)"
     init: str = ""
-    "start from these exported weights (e.g. results/o2p2_medium.pt) with a new optimiser"
+    "start a new run from these weights (e.g. results/o2p2_medium.pt) with a new optimiser; ignored when OUT already holds ckpt.pt (that run resumes)"
     probe: str = ""
     "instead of training: print the probe and heldout lines of this checkpoint on --data's held-out pairs"
     export: str = ""
-    "also write float16 weights here at the end (what plan.py loads)"
+    "also write the best float16 weights here at the end (OUT/model.pt always gets them; e.g. --export results/o2p2_medium.pt)"
     make_data: bool = False
     "generate --data (tiny preset) when it is missing"
-    bench: int = 0
-    "instead of training: time this many steps of the fp32 path and of the fast path, and the bf16 matmul rate"
 
 
-PRESETS = {
+PRESETS = {  # the bare command is the medium model (the dataclass defaults); results/ is written only with --export
     "tiny": dict(data="data/tiny", out="runs/tiny", heldout=64, D=64, percept_width=8, physics_hidden=128,
-                 render_width=8, batch=16, steps=6000, minutes=4.0, make_data=True, warmup=100, eval_every=500),
-    "medium": dict(data="data/train", out="runs/medium", heldout=500, D=128, percept_width=16, physics_hidden=256,
-                   render_width=16, steps=200000, minutes=90.0, export="results/o2p2_medium.pt"),
-    "paper": dict(data="data/train", out="runs/paper", heldout=500, steps=200000, minutes=90.0,
-                  export="results/o2p2_paper.pt"),
+                 render_width=8, batch=16, steps=6000, minutes=4.0, make_data=True, warmup=100, eval_every=500, vgg_batch=0),
+    "paper": dict(out="runs/paper", D=256, percept_width=32, physics_hidden=512, render_width=32, vgg_batch=0),
 }
 
 
@@ -164,10 +162,11 @@ class O2P2(nn.Module):
         self.percept = Perception(cfg.D, cfg.percept_width)
         self.physics = Physics(cfg.D, cfg.physics_hidden)
         self.render = Renderer(cfg.D, cfg.render_width)
+        self.to(memory_format=torch.channels_last)  # conv weights NHWC: measured faster on CPU (results/NOTES.md)
 
     def forward(self, S0: torch.Tensor, valid: torch.Tensor) -> dict:
         B = len(S0)
-        O = self.percept(S0)  # (B, N, D) = f_percept(S0)
+        O = self.percept(S0, valid)  # (B, N, D) = f_percept(S0), the real segments only
         O_bar = self.physics(O.detach(), valid)  # (B, N, D) = f_physics(O); no L_physics gradient into f_percept
         I_hat, A, H = self.render(torch.cat([O, O_bar]), torch.cat([valid, valid]))  # f_render(O), f_render(O_bar): one call
         return dict(O=O, O_bar=O_bar, I0_hat=I_hat[:B], I1_hat=I_hat[B:], A0=A[:B], H0=H[:B], A1=A[B:], H1=H[B:])
@@ -251,12 +250,15 @@ def load_vgg(spec: str) -> VGGFeatures | None:
     """
     if spec in ("", "none"):
         return None
-    if spec == "auto":  # the workplace copy, else torchvision's download, else L2 alone
-        if Path(DEFAULT_VGG).exists():
-            return load_vgg(DEFAULT_VGG)
+    if spec == "auto":  # torchvision's file in torch's hub cache, else its download, else L2 alone
+        cached = hub_vgg_path()
+        if cached.exists():
+            return load_vgg(str(cached))
         try:
             return load_vgg("download")
         except UserError:
+            print(f"--vgg auto: no VGG16 weights in {cached.parent} and no download; L2 alone "
+                  f"(pass --vgg PATH for the perceptual loss)")
             return None
     if spec == "download":
         try:
@@ -276,6 +278,11 @@ def load_vgg(spec: str) -> VGGFeatures | None:
     if any(k.startswith("features.") for k in sd):
         sd = {k[len("features."):]: v for k, v in sd.items() if k.startswith("features.")}
     return VGGFeatures(sd)
+
+
+def hub_vgg_path() -> Path:
+    """Where torch.hub keeps torchvision's VGG16 download (the file ``--vgg download`` writes)."""
+    return Path(torch.hub.get_dir()) / "checkpoints" / VGG_URL.rsplit("/", 1)[1]
 
 
 def vgg_scale(vgg: VGGFeatures | None, I_ref: torch.Tensor) -> float:
@@ -496,20 +503,37 @@ def clip_per_module(model: O2P2, max_norm: float) -> dict:
             for name in ("percept", "physics", "render")}
 
 
+def latent_loss(model: O2P2, O_bar: torch.Tensor, S1: torch.Tensor, M1: torch.Tensor) -> torch.Tensor:
+    """Not in the paper (``--latent-weight``): pull the held block's o_bar_0 toward where perception
+    puts it after it settles, ||o_bar_0 - sg(f_percept(s1_0))||^2 / D, over pairs where it is visible in I1.
+    Only f_physics gets its gradient (O_bar is computed from O.detach(); the target is stopped)."""
+    with torch.no_grad():
+        p_0 = model.percept(S1[:, :1]).float()[:, 0]  # (B, D): sg(f_percept(s1_0))
+    seen = M1[:, 0].flatten(1).any(-1)  # (B,): the held block is visible in I1
+    d2 = ((O_bar[:, 0].float() - p_0) ** 2).mean(-1)  # (B,) = ||o_bar_0 - p_0||^2 / D
+    return (d2 * seen).sum() / seen.sum().clamp(min=1)
+
+
 def train_step(model: O2P2, opt, b: dict, vgg, sigma2: float, cfg: TrainConfig, device, precision: str) -> dict:
     """One step of Sec. 2.4: forward under autocast, fp32 losses, one backward, per-module clipping, Adam."""
     with autocast(device, precision):
         res = model(b["S0"], b["valid"])
         l2_0, vgg_0 = image_losses(res["I0_hat"], b["I0"], vgg, cfg.vgg_weight, sigma2, cfg.vgg_batch)
         l2_1, vgg_1 = image_losses(res["I1_hat"], b["I1"], vgg, cfg.vgg_weight, sigma2, cfg.vgg_batch)
+        L_latent = latent_loss(model, res["O_bar"], b["S1"], b["M1"]) if cfg.latent_weight > 0 else None
     L_percept = l2_0 + vgg_0  # L2(I0_hat, I0) + L_VGG(I0_hat, I0)
     L_physics = l2_1 + vgg_1  # L2(I1_hat, I1) + L_VGG(I1_hat, I1)
     loss = L_percept + L_physics  # = L_render; the detach in O2P2.forward routes each part to its module
+    if L_latent is not None:  # not the paper: f_physics also gets w * ||o_bar_0 - sg(p_0)||^2 / D
+        loss = loss + cfg.latent_weight * L_latent
     opt.zero_grad(set_to_none=True)
     loss.backward()
     norms = clip_per_module(model, cfg.clip)
     opt.step()
-    return dict(L_percept=L_percept.item(), L_physics=L_physics.item(), l2_I0=l2_0.item(), l2_I1=l2_1.item(), **norms)
+    out = dict(L_percept=L_percept.item(), L_physics=L_physics.item(), l2_I0=l2_0.item(), l2_I1=l2_1.item(), **norms)
+    if L_latent is not None:
+        out["L_latent"] = L_latent.item()
+    return out
 
 
 def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, **state) -> None:
@@ -529,7 +553,7 @@ def init_from(model: O2P2, cfg: TrainConfig, path: str) -> None:
     """--init: copy exported (or checkpoint) weights into ``model``; the sizes must match."""
     ck = read_weights(path, "weights for --init")
     if ck["model_config"] != model_config(cfg):
-        flags = " ".join(f"--{k} {v}" for k, v in ck["model_config"].items())
+        flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in ck["model_config"].items())
         raise UserError(f"--init {path} has model config {ck['model_config']}, this run has {model_config(cfg)}: "
                         f"pass the same sizes ({flags}) or other weights")
     model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
@@ -577,8 +601,10 @@ def train(cfg: TrainConfig) -> dict:
         st = {k: ck.get(k, v) for k, v in st.items()}
         st["sigma2"] = ck["sigma2"]
         rng = np.random.default_rng([cfg.seed, st["step"]])  # a resumed run draws new batches
-        print(f"resuming {ckpt_path} at step {st['step']} ({data.fmt_time(st['seconds'])} trained)"
-              + (f"; --init {cfg.init} was used at its start" if cfg.init else ""))
+        started = ck.get("config", {}).get("init") or "random weights"
+        print(f"resuming {ckpt_path} at step {st['step']} ({data.fmt_time(st['seconds'])} trained; it started from {started})"
+              + (f"; --init {cfg.init} is ignored on resume" if cfg.init and cfg.init != ck.get("config", {}).get("init") else ""))
+        cfg = TrainConfig(**{**asdict(cfg), "init": ck.get("config", {}).get("init", "")})  # config.json keeps the run's own start
     else:
         if cfg.init:
             init_from(model, cfg, cfg.init)
@@ -592,7 +618,9 @@ def train(cfg: TrainConfig) -> dict:
     budget = cfg.minutes * 60 if cfg.minutes > 0 else math.inf
     prog = data.Progress(cfg.steps, start=st["step"], unit="steps", every=5.0, budget_s=budget - st["seconds"])
     t_saved, avg, n_img = time.time(), {}, 0
-    t_session = time.time()
+    t_start = time.time()
+    snap_dir = out / "snapshots"
+    next_snap = (math.floor(st["seconds"] / 60 / cfg.snapshot_every) + 1) * cfg.snapshot_every if cfg.snapshot_every > 0 else math.inf
 
     def checkpoint():
         save_checkpoint(ckpt_path, model, opt, cfg, **st)
@@ -611,12 +639,14 @@ def train(cfg: TrainConfig) -> dict:
         return m
 
     with open(out / "metrics.jsonl", "a") as log:
+        if cfg.init and st["step"] == 0 and not st["evals"]:
+            held_out_eval()  # step 0 of a continued run: the loaded model's own held-out line
         while st["step"] < cfg.steps and st["seconds"] < budget:
             t0 = time.time()
             lr = lr_at(cfg, st["step"], st["seconds"])
             for group in opt.param_groups:
                 group["lr"] = lr
-            b = pairs.batch(rng.choice(train_idx, cfg.batch), device)
+            b = pairs.batch(rng.choice(train_idx, cfg.batch), device, with_S1=cfg.latent_weight > 0)
             res = train_step(model, opt, b, vgg, st["sigma2"], cfg, device, precision)
             if not math.isfinite(res["L_percept"] + res["L_physics"]):
                 checkpoint()
@@ -637,12 +667,18 @@ def train(cfg: TrainConfig) -> dict:
             if time.time() - t_saved > cfg.save_every:
                 checkpoint()
                 t_saved = time.time()
-        dt = time.time() - t_session
+            if st["seconds"] / 60 >= next_snap:  # a candidate for choosing by planning (weights as they are now)
+                name = snap_dir / f"step{st['step']:06d}_{int(round(next_snap))}min.pt"
+                snap_dir.mkdir(parents=True, exist_ok=True)
+                export_weights(model, cfg, name)
+                print(f"snapshot {name}")
+                next_snap += cfg.snapshot_every
+        dt = time.time() - t_start
         final = held_out_eval() if not st["evals"] or st["evals"][-1]["step"] != st["step"] else st["evals"][-1]
     checkpoint()
     speed = dict(images_per_s=n_img / max(dt, 1e-9), seconds_total=st["seconds"], steps=st["step"], precision=precision)
     print(f"trained to step {st['step']} in {data.fmt_time(st['seconds'])} ({precision}): "
-          f"{speed['images_per_s']:.1f} pairs/s this session")
+          f"{speed['images_per_s']:.1f} pairs/s since this start")
     best = torch.load(best_path, map_location=device, weights_only=True)
     model.load_state_dict(best["model"])
     metrics = {k: v for k, v in final.items() if k not in ("step", "seconds")}
@@ -650,10 +686,11 @@ def train(cfg: TrainConfig) -> dict:
                                                speed=speed, step=st["step"], evals=st["evals"]))
     data.write_png(out / "grid.png", prediction_grid(model, pairs.batch(held_idx[:6], device)))
     data.write_png(out / "loss.png", loss_figure(st["history"], st["evals"]))
+    export_weights(model, cfg, out / "model.pt")
     if cfg.export:
         export_weights(model, cfg, cfg.export)
         print(f"exported the best weights (step {best['step']}) as float16 to {cfg.export}")
-    print(f"wrote {out}/ckpt.pt, best.pt (step {best['step']}), config.json, metrics.json, grid.png, loss.png")
+    print(f"wrote {out}/ckpt.pt, best.pt (step {best['step']}), model.pt (float16), config.json, metrics.json, grid.png, loss.png")
     print(report(metrics))
     return metrics
 
@@ -681,44 +718,9 @@ def probe(cfg: TrainConfig) -> dict:
     return metrics
 
 
-def bench(cfg: TrainConfig) -> None:
-    """Training speed on random inputs (4 of 5 objects valid), with L_VGG as training uses it:
-    the fp32 path against the fast path (bf16 where fast), then the bf16 matmul rate."""
-    device, precision = setup(cfg)
-    vgg = load_vgg(cfg.vgg)
-    vgg = vgg.to(device) if vgg is not None else None
-    B = cfg.batch
-    valid = torch.ones(B, data.K, dtype=torch.bool, device=device)
-    valid[:, -1] = False
-    b = dict(S0=torch.rand(B, data.K, 3, 64, 64, device=device), valid=valid,
-             I0=torch.rand(B, 3, 64, 64, device=device), I1=torch.rand(B, 3, 64, 64, device=device))
-    times, vgg_pairs = {}, "off" if vgg is None else f"on {cfg.vgg_batch or 'all'} pairs"
-    for name, prec in [("fp32", "fp32"), ("fast", precision)]:
-        torch.manual_seed(cfg.seed)
-        model = O2P2(cfg).to(device)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-        for i in range(cfg.bench + 2):  # two warm-up steps
-            if i == 2:
-                t0 = time.time()
-            train_step(model, opt, b, vgg, 1.0, cfg, device, prec)
-        times[name] = (time.time() - t0) / cfg.bench
-        print(f"bench {name:5s} ({prec})  batch {B}  {times[name]:.3f} s/step  {B / times[name]:.1f} pairs/s  "
-              f"threads {cfg.threads}  device {device}  VGG {vgg_pairs}")
-    a = torch.randn(4096, 4096, device=device, dtype=torch.bfloat16)
-    a @ a
-    t0, reps = time.time(), 5
-    for _ in range(reps):
-        a @ a
-    gflops = 2 * 4096 ** 3 * reps / (time.time() - t0) / 1e9
-    print(f"bench fp32 {times['fp32']:.3f} s/step  fast {times['fast']:.3f} s/step  "
-          f"speedup {times['fp32'] / times['fast']:.2f}  matmul_bf16 {gflops:.0f} GFLOP/s")
-
-
 def main(argv=None):
     cfg = data.cli(TrainConfig, PRESETS, argv, description=__doc__.split("\n")[0])
-    if cfg.bench:
-        bench(cfg)
-    elif cfg.probe:
+    if cfg.probe:
         probe(cfg)
     else:
         train(cfg)
