@@ -1,14 +1,15 @@
 """data.py -- the block world of O2P2 (Janner et al., ICLR 2019), Section 4.1.
 
-    python data.py --tiny                          # 1024 pairs into data/tiny, ~30 s on 2 cores
+    python data.py --tiny                          # 1024 pairs into data/tiny, about a minute on 2 cores
     python data.py --n 60000 --out data/train      # the paper's training set
-    python data.py --compare-goals goals # is our world the authors' world?
+
+(Is our world the authors' world?  ``python -m experiments.compare_goals``; README, section 1.)
 
 The paper: "we simulated dropping a block on top of a platform containing up to four other blocks
 ... 60,000 training images using the MuJoCo simulator ... ground truth segmentations corresponding
 to visible portions of objects". Each training pair is (I0, I1): I0 shows one block held mid-air
 above 1-4 settled blocks, I1 shows the scene after the held block was released and everything
-came to rest. The facts below come from the authors' generator (SPEC.md of the workplace, summarised in goals/README.md).
+came to rest. The facts below come from the authors' generator (summarised in goals/README.md).
 
 Scene (world frame: x right, y away from the camera is negative, z up)
 - physics: timestep 0.002 s, MuJoCo's default contacts; gravity -9.81 z.
@@ -46,7 +47,7 @@ masks (K, 64, 64); shape id, pos, quat (w, x, y, z) in both; rgb.  The held bloc
 
 The world is also what planning acts in (Sec. 2.5, Algorithm 1, line 15): ``World.drop`` releases
 a block among placed ones, ``random_goal`` makes new goal structures, ``true_action`` is the action
-that rebuilds a goal block.  At the end, under their own banner, are the helpers every script
+that rebuilds a goal block.  At the end, under their own banner, are the tools every script
 shares (the dataclass -> argparse ``cli``, ``Progress``, atomic writes, a PNG codec, ``UserError``):
 plumbing, not part of the paper.
 """
@@ -87,7 +88,7 @@ PYRAMID_LIFT = 0.007  # the pyramid's mesh sits this much above its bounding-box
 
 
 # ----------------------------------------------------------------------------------------------
-# Blocks and the MuJoCo scene
+# ALGO LOGIC: blocks and the MuJoCo scene
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class Block:
@@ -128,35 +129,64 @@ def _vertices(shape: str, lift: float = PYRAMID_LIFT) -> str:
     return " ".join(f"{c:g}" for p in v for c in p)
 
 
-def scene_xml(capacity: dict[str, int], pyramid_lift: float = PYRAMID_LIFT) -> str:
-    """MJCF of the scene with ``capacity[shape]`` blocks of each shape (unused ones are parked)."""
+@dataclass(frozen=True)
+class Scene:
+    """What the MJCF holds besides the blocks: the training scene by default.  sawyer_sim.py's
+    world changes the look and adds its arm through the empty fields (MJCF text put in place)."""
+    name: str = "o2p2 block world"
+    block_material: str = 'specular="0" shininess="0" emission="0.25"'  # attributes of each block's material
+    block_density: float | None = None  # None: MuJoCo's default, 1000
+    floor: str = '<material name="floor" rgba="0.9 0.9 0.9 1" emission="0.25"/>'
+    floor_size: float = 5.0  # half side: a 10 x 10 floor
+    lights: str = ('<light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 4"/>\n'
+                   '    <light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 1"/>')
+    side_walls: bool = True  # the invisible walls at x = -3 and x = +3
+    option: str = ""  # inside <option>
+    visual: str = ""  # inside <visual>, after <quality>
+    default: str = ""  # inside <default>
+    assets: str = ""  # after the floor's material
+    cameras: str = ""  # after the training camera "cam"
+    bodies: str = ""  # before the blocks
+    actuators: str = ""
+
+
+def scene_xml(capacity: dict[str, int], pyramid_lift: float = PYRAMID_LIFT, scene: Scene = Scene()) -> str:
+    """MJCF of the scene with ``capacity[shape]`` blocks of each shape (unused ones are parked).
+
+    >>> mujoco.MjModel.from_xml_string(scene_xml({"cube": 2})).nbody   # the world and two cubes
+    3
+    """
     bodies, mats = [], []
+    density = f' density="{scene.block_density:g}"' if scene.block_density is not None else ""
     for s in SHAPES:
         for i in range(capacity.get(s, 0)):
             n = f"{s}_{i}"
-            mats.append(f'<material name="m_{n}" rgba="0.5 0.5 0.5 1" specular="0" shininess="0" emission="0.25"/>')
+            mats.append(f'<material name="m_{n}" rgba="0.5 0.5 0.5 1" {scene.block_material}/>')
             bodies.append(f'<body name="{n}" pos="{len(bodies) * 3} {PARK_Y} 0" gravcomp="1"><freejoint/>'
-                          f'<geom name="{n}" type="mesh" mesh="{s}" material="m_{n}"/></body>')
+                          f'<geom name="{n}" type="mesh" mesh="{s}" material="m_{n}"{density}/></body>')
     meshes = "".join(f'<mesh name="{s}" vertex="{_vertices(s, pyramid_lift)}"/>' for s in SHAPES)
     wall = 'rgba="0 0 0 0" group="3"'  # invisible (group 3 is never drawn) but collides
-    return f"""<mujoco model="o2p2 block world">
+    sides = (f'<geom name="wall_left" type="box" pos="-3.1 0 0" size="0.1 20 20" {wall}/>'
+             f'<geom name="wall_right" type="box" pos="3.1 0 0" size="0.1 20 20" {wall}/>') if scene.side_walls else ""
+    f = scene.floor_size
+    return f"""<mujoco model="{scene.name}">
   <compiler angle="radian"/>
-  <option timestep="0.002"/>
-  <visual><global offwidth="{RENDER}" offheight="{RENDER}"/><quality offsamples="0" shadowsize="2048"/></visual>
+  <option timestep="0.002">{scene.option}</option>
+  <visual><global offwidth="{RENDER}" offheight="{RENDER}"/><quality offsamples="0" shadowsize="2048"/>{scene.visual}</visual>
+  <default>{scene.default}</default>
   <asset>{meshes}
-    <material name="floor" rgba="0.9 0.9 0.9 1" emission="0.25"/>
+    {scene.floor}{scene.assets}
     {''.join(mats)}
   </asset>
   <worldbody>
-    <camera name="cam" pos="0 5 1" euler="-1.57 0 0" fovy="45"/>
-    <light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 4"/>
-    <light diffuse="1.5 1.5 1.5" dir="0 -1 0" pos="0 4 1"/>
-    <geom name="floor" type="plane" pos="0 0 {FLOOR_Z}" size="5 5 0.1" material="floor"/>
+    <camera name="cam" pos="0 5 1" euler="-1.57 0 0" fovy="45"/>{scene.cameras}
+    {scene.lights}
+    <geom name="floor" type="plane" pos="0 0 {FLOOR_Z}" size="{f:g} {f:g} 0.1" material="floor"/>
     <geom name="wall_back" type="box" pos="0 -4.1 0" size="20 0.1 20" {wall}/>
-    <geom name="wall_left" type="box" pos="-3.1 0 0" size="0.1 20 20" {wall}/>
-    <geom name="wall_right" type="box" pos="3.1 0 0" size="0.1 20 20" {wall}/>
+    {sides}{scene.bodies}
     {''.join(bodies)}
   </worldbody>
+  <actuator>{scene.actuators}</actuator>
 </mujoco>"""
 
 
@@ -229,9 +259,10 @@ class World:
     ((1, 64, 64), (64, 64, 3), dtype('uint8'))
     """
 
-    def __init__(self, capacity: dict[str, int] | int = 5, shadows: bool = False, pyramid_lift: float = PYRAMID_LIFT):
+    def __init__(self, capacity: dict[str, int] | int = 5, shadows: bool = False, pyramid_lift: float = PYRAMID_LIFT,
+                 scene: Scene = Scene()):
         self.capacity = {s: capacity for s in SHAPES} if isinstance(capacity, int) else dict(capacity)
-        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.capacity, pyramid_lift))
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.capacity, pyramid_lift, scene))
         self.pyramid_lift = pyramid_lift
         self.data = mujoco.MjData(self.model)
         self.slots = {s: [self.model.body(f"{s}_{i}").id for i in range(self.capacity.get(s, 0))] for s in SHAPES}
@@ -380,16 +411,26 @@ class World:
 
     def masks(self) -> np.ndarray:
         """Visible (occlusion-aware) mask of each active block, bool (N, 64, 64)."""
-        seg = self._render128(True)[..., 0]  # geom id per pixel, -1 for background
-        geoms = self.model.body_geomadr[self.active]
-        full = (seg[None] == geoms[:, None, None]).astype(np.float32)  # (N, 128, 128)
-        return downsample2(full.transpose(1, 2, 0)).transpose(2, 0, 1) > 0
+        return visible_masks(self._render128(True)[..., 0], self.model.body_geomadr[self.active])
 
     def close(self) -> None:
         if self.renderer is not None:
             self.renderer.close()
             self.renderer = None
 
+
+
+def visible_masks(seg: np.ndarray, geoms: np.ndarray) -> np.ndarray:
+    """The one mask rule: each geom's pixels in a segmentation render at 128 (geom id per pixel,
+    -1 for background), downsampled as the images are, then > 0 (this reproduces the original's
+    one-pixel dilation).  seg (128, 128), geoms (N,) -> bool (N, 64, 64).
+
+    >>> seg = np.full((4, 4), -1); seg[0, 0] = 7
+    >>> visible_masks(seg, np.array([7, 8])).astype(int).tolist()
+    [[[1, 0], [0, 0]], [[0, 0], [0, 0]]]
+    """
+    full = (seg[None] == np.asarray(geoms)[:, None, None]).astype(np.float32)  # (N, 128, 128)
+    return downsample2(full.transpose(1, 2, 0)).transpose(2, 0, 1) > 0
 
 
 def render_segment(world: World, block: Block) -> tuple[np.ndarray, np.ndarray]:
@@ -401,16 +442,19 @@ def render_segment(world: World, block: Block) -> tuple[np.ndarray, np.ndarray]:
     return world.render() * mask[..., None], mask
 
 
-def scene_world(n: int, shadows: bool = False, cache: dict = {}) -> World:
-    """A World that fits n blocks of any shapes (cached: compiling one costs milliseconds)."""
+WORLDS: dict[tuple[int, bool], World] = {}  # scene_world's cache, keyed by (n, shadows)
+
+
+def scene_world(n: int, shadows: bool = False) -> World:
+    """A World that fits n blocks of any shapes, kept in ``WORLDS`` (compiling one costs milliseconds)."""
     key = (n, shadows)
-    if key not in cache:
-        cache[key] = World({s: max(n, 1) for s in SHAPES}, shadows=shadows)
-    return cache[key]
+    if key not in WORLDS:
+        WORLDS[key] = World({s: max(n, 1) for s in SHAPES}, shadows=shadows)
+    return WORLDS[key]
 
 
 # ----------------------------------------------------------------------------------------------
-# Sampling a training pair
+# ALGO LOGIC: sampling a training pair
 # ----------------------------------------------------------------------------------------------
 def random_rgb(rng: np.random.Generator) -> np.ndarray:
     return np.array(colorsys.hsv_to_rgb(rng.uniform(0, 1), rng.uniform(0.5, 1), rng.uniform(0.5, 1)))
@@ -469,7 +513,7 @@ def pad_pair(p: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# Dataset: shards on disk, generation with workers, resume, loading
+# Plumbing: shards on disk, generation with workers, resume, loading
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class DataConfig:
@@ -485,11 +529,7 @@ class DataConfig:
     shard: int = 500
     "pairs per shard file, at most: a small job is cut into one shard per worker (a dataset keeps the shard size it was started with)"
     shadows: bool = False
-    "render shadow maps (the goal images have them; far slower per frame: README gives the cost)"
-    compare_goals: str = ""
-    "instead of generating: re-render every goal set under this folder and compare with its png/masks"
-    figure: str = "results/compare_goals.png"
-    "with --compare-goals: where the original | ours picture goes"
+    "render shadow maps (the goal images have them; far slower per frame: results/NOTES.md gives the cost)"
 
 
 DATA_PRESETS = {"tiny": dict(n=1024, out="data/tiny", shard=256), "paper": dict(n=60000, out="data/train")}
@@ -613,7 +653,7 @@ def load_shard(path) -> dict[str, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Goals: the public goal towers, and checking that our world renders them as the authors did
+# Goals: the public goal towers (experiments/compare_goals.py checks that we render them as the authors did)
 # ----------------------------------------------------------------------------------------------
 def goal_sets(folder) -> list[Path]:
     """``folder`` itself if it holds goals.json, else its sub-folders that do."""
@@ -651,40 +691,8 @@ def load_goals(set_dir) -> list[dict]:
     return goals
 
 
-def compare_goals(folder, figure: str, shadows: bool = True) -> tuple[float, float]:
-    """Re-render every goal from its json state and compare with its png and masks."""
-    ious, maes, rows, n = [], [], [], 0
-    for set_dir in goal_sets(folder):
-        goals = load_goals(set_dir)
-        cap = {s: max(sum(b.shape == s for b in g["blocks"]) for g in goals) for s in SHAPES}
-        world = World(cap, shadows=shadows)
-        s_iou, s_mae = [], []
-        for g in goals:
-            world.reset(g["blocks"])
-            img, m = world.render(), world.masks()
-            if g["image"] is not None:
-                s_mae.append(np.abs(img.astype(float) - g["image"]).mean())
-            if g["masks"] is not None:
-                inter = (m & g["masks"]).sum((1, 2))
-                union = (m | g["masks"]).sum((1, 2))
-                s_iou.extend((inter / np.maximum(union, 1))[union > 0])
-            if len(rows) < 12 and any(g is h for h in goals[:2]):  # the first two goals of each set
-                rows.append([g["image"] if g["image"] is not None else img * 0, img])
-        world.close()
-        n += len(goals)
-        ious += s_iou
-        maes += s_mae
-        print(f"set {set_dir.name:26s} goals {len(goals):3d}  mask_iou {np.mean(s_iou):.4f}  pixel_mae {np.mean(s_mae):.3f}")
-    if figure:
-        pairs = [np.concatenate(r, 1) for r in rows]
-        write_png(figure, image_grid([pairs[i:i + 3] for i in range(0, len(pairs), 3)]))
-        print(f"wrote {figure} (original | ours)")
-    print(f"goals {n}  mask_iou {np.mean(ious):.4f}  pixel_mae {np.mean(maes):.3f}")
-    return float(np.mean(ious)), float(np.mean(maes))
-
-
 # ----------------------------------------------------------------------------------------------
-# Planning in this world (Sec. 2.5, 4.3): the action that rebuilds a goal block, new goals
+# ALGO LOGIC: planning in this world (Sec. 2.5, 4.3): the action that rebuilds a goal block, new goals
 # ----------------------------------------------------------------------------------------------
 def true_action(b: Block) -> np.ndarray:
     """The planner's action (shape id, x, y, z, yaw, r, g, b) that drops ``b`` exactly at its pose
@@ -699,14 +707,14 @@ def true_action(b: Block) -> np.ndarray:
 
 
 def random_goal(rng: np.random.Generator, n_blocks: int, tries: int = 300, moved: float = 0.05,
-                shadows: bool = False, max_z: float = 2.4) -> dict:
+                shadows: bool = False, max_z: float = 2.4, shapes: tuple[str, ...] = SHAPES) -> dict:
     """A random stable structure of ``n_blocks`` blocks, as a goal (id, blocks, image, masks),
     in the spirit of the goal towers.  Blocks are dropped one by one, either on a free stretch of
     floor or onto the top of a cube or rectangle already there (or, for a rectangle, across two
     tops at the same height: a bridge).  A drop is kept only if no earlier block moved more than
     ``moved``, the new block came to rest upright within 0.2 (in x, y) of where it was let go, and
     below ``max_z`` (four layers; the planner releases blocks up to z = 3): a structure a planner
-    can rebuild block by block."""
+    can rebuild block by block.  Each block's shape is drawn uniformly from ``shapes``."""
     world = scene_world(n_blocks, shadows)
     blocks: list[Block] = []
     half = lambda shape: HALF[shape][0] * (1.0 if shape == "horizontal_rectangle" else 1.2)  # x half-extent, yawed
@@ -716,7 +724,7 @@ def random_goal(rng: np.random.Generator, n_blocks: int, tries: int = 300, moved
             break
         if fails > 30:  # a dead end (say, pyramids everywhere): start again
             blocks, fails = [], 0
-        s = SHAPES[int(rng.integers(len(SHAPES)))]
+        s = shapes[int(rng.integers(len(shapes)))]
         tops = [b for b in blocks if b.shape != "tetrahedron"
                 and not any(c.pos[2] > b.pos[2] + 0.5 and abs(c.pos[0] - b.pos[0]) < 0.8 for c in blocks)]
         pairs = [(a, b) for a in tops for b in tops if a.pos[0] < b.pos[0] and abs(a.pos[2] - b.pos[2]) < 0.05
@@ -763,16 +771,12 @@ def save_goal_set(goals: list[dict], folder) -> Path:
 
 
 def main(argv=None):
-    cfg = cli(DataConfig, DATA_PRESETS, argv, description=__doc__.split("\n")[0])
-    if cfg.compare_goals:
-        compare_goals(cfg.compare_goals, cfg.figure)
-    else:
-        generate(cfg)
+    generate(cli(DataConfig, DATA_PRESETS, argv, description=__doc__.split("\n")[0]))
 
 
 
 # ==============================================================================================
-# Not part of the paper: helpers every script shares (errors, the dataclass -> argparse cli,
+# Not part of the paper: the toolbox every script shares (errors, the dataclass -> argparse cli,
 # seeding, progress lines, timers, atomic files, a PNG codec, image grids)
 # ==============================================================================================
 class UserError(Exception):
@@ -792,19 +796,21 @@ def main_guard(main):
 
 
 def field_docs(cls) -> dict[str, str]:
-    """The one-line docstring under each dataclass field, read from the source.
+    """The one-line docstring under each dataclass field, read from the source (a subclass's
+    fields, and those it inherits from its dataclass bases).
 
     >>> field_docs(DataConfig)["n"]
     'number of pairs'
     """
-    try:
-        body = ast.parse(inspect.getsource(cls)).body[0].body
-    except (OSError, TypeError):
-        return {}
     docs = {}
-    for a, b in zip(body, body[1:]):
-        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
-            docs[a.target.id] = str(b.value.value)
+    for c in reversed([c for c in cls.__mro__ if dataclasses.is_dataclass(c)]):  # a subclass's docs win
+        try:
+            body = ast.parse(inspect.getsource(c)).body[0].body
+        except (OSError, TypeError):
+            continue
+        for a, b in zip(body, body[1:]):
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+                docs[a.target.id] = str(b.value.value)
     return docs
 
 

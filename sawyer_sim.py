@@ -1,11 +1,51 @@
 """sawyer_sim.py -- a simulated Sawyer arm builds the goal towers from camera images (O2P2,
 Janner et al. ICLR 2019, Section 4.4 "Transfer to Robotic Arm" and appendix "Sawyer results").
 
-    python sawyer_sim.py --eval                 # 25 goals, last line `sawyer built n/25`
+    python -m experiments.sawyer_eval          # 25 goals, last line `sawyer built n/25`
 
-We have no robot, so this is its closest honest stand-in: a 7-joint arm with a parallel gripper in
-MuJoCo, standing behind the block world of data.py, that really picks blocks from a supply area and
-places them, watched by a camera whose images differ from the training renders.
+The file reads as Section 4.4: first the method (segmenting camera images, the embedder that
+replaces lines 6-8 of Algorithm 1, and the cost with its two pixel terms), then, under its own
+banner, the simulated arm that stands in for the robot.  The evaluation, its ablations and the
+pick-and-place check with true actions are experiments/sawyer_eval.py.
+
+Segmentation, as the paper's Sec. 4.4 (``segment``):
+1. colour filter: pixels whose HSV saturation and value exceed ``sat_min`` / ``val_min`` (the
+   blocks' colours have S, V >= 0.5; floor and arm are grey);
+2. connected components (4-neighbours whose chromaticity r, g, b / (r + g + b) differs by less
+   than ``chroma_tol``: shading changes brightness, not chromaticity), kept if >= ``min_pixels``;
+3. every pixel of a segment replaced by the segment's mean colour (``--mean-fill``);
+4. each mask replaced by its nearest neighbour in pixel MSE (= Hamming distance for binary masks)
+   among the masks of our rendered training set (``MaskIndex``, ``--nn-masks``): masks of
+   ``data.generate`` pairs, indexed by their 16 x 16 block averages; the 64 nearest there are
+   then compared exactly.  Cached under data/sawyer_masks.
+
+The embedder (``Embedder``), o_m = f_embedder(a_m): a two-layer MLP (features of the action -> 512
+-> D).  Its data: camera images of the gripper holding each of ``embed_blocks`` blocks (cubes and
+rectangles of random colours) at 100 positions each, the arm posed by inverse kinematics; the
+label is what f_percept says about the held block's segment (steps 1-4 above), the input is the
+action read from the gripper's true position.  Loss: mean squared error, Adam.
+
+Planning (``plan.algorithm1`` with the hooks ``embed`` and ``extra_cost``): the embedder replaces
+lines 6-8, and the cost of a sample is
+
+    d_m = ||o_goal - o_bar||_2 + c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
+
+with L2 the mean squared pixel error, c the mean distance between the goal's object vectors (so
+the weights do not depend on the model's scale), s_goal the observed segment of the nearest goal object
+(the paper: "a pixelwise L2 distance between the observed and rendered object segments and
+between the rendered object segments before and after use of the physics module").
+f_render costs ~8 ms a sample here (paper-size model, one thread), so the two pixel terms are
+rendered only for the best ``extra_frac`` (25%) of each CEM batch by object distance; the others
+get the batch's largest pixel term (they are far from being elites anyway).
+The ablations are flags of SawyerConfig (so of experiments/sawyer_eval.py): ``--no-embedder``
+observes sampled actions as plan.py does (rendered in the training world); ``--no-extra-terms``,
+``--no-nn-masks`` and ``--no-mean-fill``.
+
+The robot.  We have no robot, so its closest honest stand-in is a 7-joint arm with a parallel
+gripper in MuJoCo, standing behind the block world of data.py (``SawyerWorld`` is a ``data.World``
+whose ``data.Scene`` adds the arm, the "real" look and the second camera), that really picks
+blocks from a supply area and places them, watched by a camera whose images differ from the
+training renders.
 
 The arm (``arm_xml``).  Primitive geoms with Sawyer's link proportions (its URDF: shoulder 0.317 m
 above the base and 0.081 m forward, upper arm 0.40 m, forearm 0.40 m, wrist-to-flange 0.17 m),
@@ -37,48 +77,17 @@ specular, shiny, less emissive materials (specular 0.5, shininess 0.5, emission 
 gripper in view; and a camera a little off the training camera: position (0.08, 5.1, 1.05)
 instead of (0, 5, 1) (0.14 away), pitched 1 degree down and turned 1 degree towards +x, fovy 46 instead of 45.
 
-Segmentation, as the paper's Sec. 4.4 (``segment``):
-1. colour filter: pixels whose HSV saturation and value exceed ``sat_min`` / ``val_min`` (the
-   blocks' colours have S, V >= 0.5; floor and arm are grey);
-2. connected components (4-neighbours whose chromaticity r, g, b / (r + g + b) differs by less
-   than ``chroma_tol``: shading changes brightness, not chromaticity), kept if >= ``min_pixels``;
-3. every pixel of a segment replaced by the segment's mean colour (``--mean-fill``);
-4. each mask replaced by its nearest neighbour in pixel MSE (= Hamming distance for binary masks)
-   among the masks of our rendered training set (``MaskIndex``, ``--nn-masks``): masks of
-   ``data.generate`` pairs, indexed by their 16 x 16 block averages; the 64 nearest there are
-   then compared exactly.  Cached under data/sawyer_masks.
-
-The embedder (``Embedder``), o_m = f_embedder(a_m): a two-layer MLP (features of the action -> 512
--> D).  Its data: camera images of the gripper holding each of ``embed_blocks`` blocks (cubes and
-rectangles of random colours) at 100 positions each, the arm posed by inverse kinematics; the
-label is what f_percept says about the held block's segment (steps 1-4 above), the input is the
-action read from the gripper's true position.  Loss: mean squared error, Adam.
-
-Planning (``plan.algorithm1`` with the hooks ``embed`` and ``extra_cost``): the embedder replaces
-lines 6-8, and the cost of a sample is
-
-    d_m = ||o_goal - o_bar||_2 + c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
-
-with L2 the mean squared pixel error, c the mean distance between the goal's object vectors (so
-the weights do not depend on the model's scale), s_goal the observed segment of the nearest goal object
-(the paper: "a pixelwise L2 distance between the observed and rendered object segments and
-between the rendered object segments before and after use of the physics module").
-f_render costs ~8 ms a sample here (paper-size model, one thread), so the two pixel terms are
-rendered only for the best ``extra_frac`` (25%) of each CEM batch by object distance; the others
-get the batch's largest pixel term (they are far from being elites anyway).
-``--no-embedder`` observes sampled actions as plan.py does (rendered in the training world);
-``--no-extra-terms``, ``--no-nn-masks`` and ``--no-mean-fill`` are the ablations.
-
 Blocks here weigh a tenth of data.py's (``BLOCK_DENSITY``; relative masses, and so how blocks
 rest on each other, are the same) so that the fingers' friction can hold them.
 
-Letters in shape comments: M action samples, N goal objects, D object size, A = 8 numbers per action.
+Letters in shape comments: M action samples, N goal objects, D object size, A = 8 numbers per action
+(columns plan.A_SHAPE, plan.A_XYZ, plan.A_YAW, plan.A_RGB).
 """
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -88,413 +97,73 @@ import data
 import mujoco  # after data: data sets MUJOCO_GL
 import plan  # Algorithm 1, CEM, the metric, the learned model's calls
 from data import SHAPES, Block, UserError, World
+from perceive import images
+from plan import A_RGB, A_SHAPE, A_XYZ, A_YAW  # the columns of an action (shape id, x, y, z, yaw, r, g, b)
 
-SCALE = 5.0  # the arm is Sawyer x 5
-BASE = np.array([0.4, -2.1, data.FLOOR_Z])  # the arm's base, behind the block world
-SUPPLY = np.array([3.2, -0.4])  # where the next block waits (out of the camera's view)
 WORKSPACE = dict(x=(-1.75, 1.75), y=(-0.5, 0.0), z=(-0.1, 2.5), yaw=(0.0, np.pi))  # where actions may put blocks
-TCP_Z = 0.57  # the tool point, on the hand's axis: where a held block's centre is (top 0.05 below the palm)
-IK_DAMPING = 0.05
-W_ROT = 0.5  # weight of the rotation error (radians) against position error (units)
-SPEED = 3.5  # units / s of the tool point
-CTRL_DT = 0.01  # control tick (5 physics steps)
-OPEN, CLOSED = 0.55, 0.25  # finger targets: half-opening of the gripper (block half-width 0.4)
-HOME = np.array([2.0, -1.6, 2.6])  # tool point when waiting (behind the blocks, high)
-PICKABLE = ("cube", "horizontal_rectangle")
-BLOCK_DENSITY = 100  # data.py: 1000 (MuJoCo default); a 0.8 cube weighs 51 here, not 512, so friction can hold it
-ARM_JOINTS = [f"j{i}" for i in range(7)]
+PICKABLE = ("cube", "horizontal_rectangle")  # what the parallel gripper holds
 
 
 # ----------------------------------------------------------------------------------------------
-# The scene: the block world of data.py, the arm, the "real" camera and lights
+# Configuration
 # ----------------------------------------------------------------------------------------------
-def arm_xml() -> str:
-    """MJCF of the arm: Sawyer's kinematic chain j0..j6 with its link proportions x SCALE."""
-    s = SCALE
-    grey = 'material="arm"'
-    dark = 'material="arm_dark"'
-    r = 0.06 * s  # link radius
-    return f"""
-    <body name="pedestal" childclass="arm" pos="{BASE[0]} {BASE[1]} {BASE[2]}">
-      <geom type="cylinder" size="{0.09 * s} {0.15 * s}" pos="0 0 {0.15 * s}" {dark}/>
-      <body name="l0" pos="0 0 {0.30 * s}" gravcomp="1">
-        <joint name="j0" axis="0 0 1" range="-3.05 3.05" damping="2000" armature="50"/>
-        <geom type="cylinder" size="{0.075 * s} {0.04 * s}" pos="0 0 {0.04 * s}" {grey}/>
-        <geom type="capsule" fromto="0 0 {0.08 * s} {0.081 * s} 0 {0.237 * s}" size="{r}" {grey}/>
-        <body name="l1" pos="{0.081 * s} 0 {0.237 * s}" gravcomp="1">
-          <joint name="j1" axis="0 1 0" range="-3.0 2.2" damping="2000" armature="50"/>
-          <geom type="sphere" size="{1.2 * r}" {dark}/>
-          <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{r}" {grey}/>
-          <body name="l2" pos="{0.2 * s} 0 0" gravcomp="1">
-            <joint name="j2" axis="1 0 0" range="-3.04 3.04" damping="1000" armature="30"/>
-            <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{0.9 * r}" {grey}/>
-            <body name="l3" pos="{0.2 * s} 0 0" gravcomp="1">
-              <joint name="j3" axis="0 1 0" range="-3.04 3.04" damping="1000" armature="30"/>
-              <geom type="sphere" size="{1.05 * r}" {dark}/>
-              <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{0.8 * r}" {grey}/>
-              <body name="l4" pos="{0.2 * s} 0 0" gravcomp="1">
-                <joint name="j4" axis="1 0 0" range="-2.98 2.98" damping="500" armature="20"/>
-                <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{0.7 * r}" {grey}/>
-                <body name="l5" pos="{0.2 * s} 0 0" gravcomp="1">
-                  <joint name="j5" axis="0 1 0" range="-2.98 2.98" damping="500" armature="20"/>
-                  <geom type="sphere" size="{0.8 * r}" {dark}/>
-                  <geom type="capsule" fromto="0 0 0 {0.12 * s} 0 0" size="{0.6 * r}" {grey}/>
-                  <body name="hand" pos="{0.17 * s} 0 0" xyaxes="0 0 -1 0 1 0" gravcomp="1">
-                    <joint name="j6" axis="0 0 1" range="-4.71 4.71" damping="300" armature="10"/>
-                    <geom name="palm" type="box" size="0.3 0.7 0.06" pos="0 0 0.06" {dark}/>
-                    <site name="tcp" pos="0 0 {TCP_Z}" size="0.03"/>
-                    <body name="finger_a" pos="0 0 0.12" gravcomp="1">
-                      <joint name="fa" type="slide" axis="0 1 0" range="0.2 0.62" damping="200"/>
-                      <geom name="finger_a" type="box" size="0.12 0.05 0.27" pos="0 0.05 0.27" friction="1.5 0.02 0.001" {dark}/>
-                    </body>
-                    <body name="finger_b" pos="0 0 0.12" gravcomp="1">
-                      <joint name="fb" type="slide" axis="0 -1 0" range="0.2 0.62" damping="200"/>
-                      <geom name="finger_b" type="box" size="0.12 0.05 0.27" pos="0 -0.05 0.27" friction="1.5 0.02 0.001" {dark}/>
-                    </body>
-                  </body>
-                </body>
-              </body>
-            </body>
-          </body>
-        </body>
-      </body>
-    </body>"""
-
-
-def arm_actuators() -> str:
-    kp = {"j0": 4e5, "j1": 6e5, "j2": 3e5, "j3": 4e5, "j4": 1.5e5, "j5": 1.5e5, "j6": 8e4}
-    s = "".join(f'<position name="a_{j}" joint="{j}" kp="{kp[j]}" kv="{kp[j] / 10}" ctrlrange="-5 5"/>' for j in ARM_JOINTS)
-    s += '<position name="a_fa" joint="fa" kp="40000" kv="2000" ctrlrange="0 1" forcerange="-12000 12000"/>'
-    s += '<position name="a_fb" joint="fb" kp="40000" kv="2000" ctrlrange="0 1" forcerange="-12000 12000"/>'
-    return s
+@dataclass
+class SawyerConfig:
+    """The Sec. 4.4 method's settings (``Builder``); experiments/sawyer_eval.py adds the goals and outputs."""
+    checkpoint: str = "results/o2p2_medium.pt"
+    "trained O2P2 weights (train.load_model)"
+    embedder: bool = True
+    "the embedder replaces Algorithm 1 lines 6-8 (else: render each sample in the training world, as plan.py)"
+    extra_terms: bool = True
+    "add the pixel L2 terms (observed vs rendered segment, rendered before vs after physics) to the cost"
+    nn_masks: bool = True
+    "segmentation step 4: replace each mask by its nearest training mask"
+    mean_fill: bool = True
+    "segmentation step 3: fill each segment with its mean colour"
+    w_obs: float = 10.0
+    "weight of L2(f_render(o_bar), s_goal) (mean squared pixel error of [0, 1] pixels, times the mean distance between goal objects)"
+    w_move: float = 10.0
+    "weight of L2(f_render(o_m), f_render(o_bar)) (same units)"
+    extra_frac: float = 0.25
+    "the pixel terms are rendered for this best fraction (by object distance) of each CEM batch; the rest get the batch's largest value"
+    iters: int = 3
+    "CEM iterations per action (paper 5)"
+    samples: int = 200
+    "CEM samples per iteration (paper 1000)"
+    elite_frac: float = 0.1
+    "CEM elite fraction (paper 0.1)"
+    embed_blocks: int = 10
+    "blocks in the embedder's data (half cubes, half rectangles)"
+    embed_positions: int = 100
+    "poses per block (the paper: 100)"
+    embed_steps: int = 3000
+    "Adam steps (batch 128) of the embedder"
+    embed_seconds: float = 120.0
+    "wall-clock cap on the embedder's training"
+    mask_pairs: int = 1200
+    "training pairs whose masks the nearest-neighbour step searches (generated once into data/sawyer_masks_N)"
+    threshold: float = 0.2
+    "a build succeeds when every shape matches and the largest matched error is below this"
+    threads: int = 1
+    "torch CPU threads"
+    seed: int = 0
+    "goal j is planned with numpy Generator([seed, j])"
 
 
 @dataclass
-class Look:
-    """How the 'real' camera and scene look (the training world: see data.py)."""
-    cam_pos: tuple = (0.08, 5.1, 1.05)
-    pitch_deg: float = 1.0  # tilted down
-    yaw_deg: float = 1.0  # turned towards +x (image right)
-    fovy: float = 46.0
-    specular: float = 0.5
-    shininess: float = 0.5
-    emission: float = 0.1
-    noise: float = 3.0  # sensor noise sigma, 0-255 scale
+class SegConfig:
+    """The segmentation's thresholds (steps 1-2 of the module docstring) and its two switches (steps 3-4)."""
+    sat_min: float = 0.22
+    val_min: float = 0.25
+    chroma_tol: float = 0.08
+    min_pixels: int = 20
+    mean_fill: bool = True
+    nn_masks: bool = True
 
 
-def scene_xml(capacity: dict[str, int], look: Look = Look()) -> str:
-    """The block world of data.py (same meshes, floor, back wall, physics) with the arm, the
-    'real' materials and lights, and two cameras: ``cam`` (the training camera) and ``real``."""
-    bodies, mats = [], []
-    for s in SHAPES:
-        for i in range(capacity.get(s, 0)):
-            n = f"{s}_{i}"
-            mats.append(f'<material name="m_{n}" rgba="0.5 0.5 0.5 1" specular="{look.specular}" '
-                        f'shininess="{look.shininess}" emission="{look.emission}"/>')
-            bodies.append(f'<body name="{n}" pos="{len(bodies) * 3} {data.PARK_Y} 0" gravcomp="1"><freejoint/>'
-                          f'<geom name="{n}" type="mesh" mesh="{s}" material="m_{n}" density="{BLOCK_DENSITY}"/></body>')
-    meshes = "".join(f'<mesh name="{s}" vertex="{data._vertices(s)}"/>' for s in SHAPES)
-    # the real camera: the training camera (x axis = world +x, y axis = world -z, looking along -y)
-    # turned by yaw about world z (towards +x, image right) and tilted down by pitch about world x
-    yaw, pitch = np.radians(look.yaw_deg), np.radians(look.pitch_deg)
-    Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
-    Rx = np.array([[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]])
-    xaxis, yaxis = Rz @ Rx @ np.array([1.0, 0, 0]), Rz @ Rx @ np.array([0, 0, -1.0])
-    cx, cy, cz = look.cam_pos
-    return f"""<mujoco model="o2p2 sawyer world">
-  <compiler angle="radian"/>
-  <option timestep="0.002"><flag multiccd="enable"/></option>
-  <visual><global offwidth="{data.RENDER}" offheight="{data.RENDER}"/><quality offsamples="0" shadowsize="2048"/>
-    <headlight ambient="0.1 0.1 0.1" diffuse="0.3 0.3 0.3"/></visual>
-  <default><default class="arm"><geom contype="2" conaffinity="1" friction="1 0.005 0.0001"/></default></default>
-  <asset>{meshes}
-    <material name="floor" rgba="0.85 0.84 0.82 1" emission="0.1" specular="0.2"/>
-    <material name="arm" rgba="0.55 0.55 0.57 1" specular="0.6" shininess="0.6"/>
-    <material name="arm_dark" rgba="0.15 0.15 0.16 1" specular="0.4" shininess="0.4"/>
-    {''.join(mats)}
-  </asset>
-  <worldbody>
-    <camera name="cam" pos="0 5 1" euler="-1.57 0 0" fovy="45"/>
-    <camera name="real" pos="{cx} {cy} {cz}" xyaxes="{' '.join(f'{v:.6f}' for v in (*xaxis, *yaxis))}" fovy="{look.fovy}"/>
-    <light diffuse="0.85 0.82 0.75" specular="0.3 0.3 0.3" dir="-0.35 -0.8 -0.5" pos="3 4 4" castshadow="true"/>
-    <light diffuse="0.6 0.6 0.65" specular="0.1 0.1 0.1" dir="0 -1 -0.1" pos="0 4 1" castshadow="false"/>
-    <geom name="floor" type="plane" pos="0 0 {data.FLOOR_Z}" size="6 6 0.1" material="floor"/>
-    <geom name="wall_back" type="box" pos="0 -4.1 0" size="20 0.1 20" rgba="0 0 0 0" group="3"/>
-    {arm_xml()}
-    {''.join(bodies)}
-  </worldbody>
-  <actuator>{arm_actuators()}</actuator>
-</mujoco>"""
-
-
-class SawyerWorld(World):
-    """data.World's block world with the arm in it.  ``reset`` / ``blocks`` / ``settle`` /
-    ``render`` (the training camera) work as in data.World; ``camera()`` is the real camera."""
-
-    def __init__(self, capacity: dict[str, int] | int = 6, look: Look = Look(), seed: int = 0):
-        self.capacity = {s: capacity for s in SHAPES} if isinstance(capacity, int) else dict(capacity)
-        self.look = look
-        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.capacity, look))
-        self.data = mujoco.MjData(self.model)
-        self.slots = {s: [self.model.body(f"{s}_{i}").id for i in range(self.capacity.get(s, 0))] for s in SHAPES}
-        self.renderer = None
-        self.shadows = False  # the training camera's renders (render(), masks()) stay as data.World's
-        self.active, self.shape_of = [], []
-        self.opt = mujoco.MjvOption()
-        self.opt.geomgroup[3] = 0
-        self.noise_rng = np.random.default_rng([seed, 99])
-        m = self.model
-        self.qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
-        self.vadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
-        self.fadr = [m.jnt_qposadr[m.joint(f).id] for f in ("fa", "fb")]
-        self.lo, self.hi = m.jnt_range[[m.joint(j).id for j in ARM_JOINTS]].T
-        self.tcp = m.site("tcp").id
-        self.hand = m.body("hand").id
-        self.act = np.array([m.actuator(f"a_{j}").id for j in ARM_JOINTS])
-        self.grip_act = [m.actuator("a_fa").id, m.actuator("a_fb").id]
-        self.arm_geoms = set(np.flatnonzero(m.geom_bodyid >= m.body("l0").id).tolist()) - \
-            set(m.body_geomadr[[b for s in self.slots.values() for b in s]].tolist())
-        self.real = None  # the real camera's renderer (shadows on)
-        self.q_home = None
-        self.recording: list[np.ndarray] | None = None  # set to [] to record camera frames while moving
-        self._t = 0
-
-    # -- state ------------------------------------------------------------------------------
-    def reset(self, blocks: list[Block]) -> None:
-        """Blocks in the scene, arm at home, gripper open, everything at rest."""
-        for b in blocks:
-            if b.shape not in PICKABLE:
-                pass  # goal states may be shown whatever their shapes; only picking refuses
-        super().reset(blocks)
-        self.home()
-
-    def home(self) -> None:
-        """Put the arm (kinematically) at its home pose, gripper open, servos holding it."""
-        if self.q_home is None:
-            self.q_home = self.solve_ik(HOME, 0.0, q0=np.array([0, -0.6, 0, 1.2, 0, 1.0, 0.0]))
-        self.set_arm(self.q_home, OPEN)
-
-    def set_arm(self, q: np.ndarray, grip: float) -> None:
-        d = self.data
-        d.qpos[self.qadr] = q
-        d.qvel[self.vadr] = 0
-        for a in self.fadr:
-            d.qpos[a] = grip
-        d.ctrl[self.act] = q
-        d.ctrl[self.grip_act] = grip
-        mujoco.mj_forward(self.model, d)
-
-    def arm_q(self) -> np.ndarray:
-        return self.data.qpos[self.qadr].copy()
-
-    def tool(self) -> tuple[np.ndarray, np.ndarray]:
-        """Tool point position (3,) and hand rotation matrix (3, 3)."""
-        return self.data.site_xpos[self.tcp].copy(), self.data.xmat[self.hand].reshape(3, 3).copy()
-
-    # -- inverse kinematics -------------------------------------------------------------------
-    @staticmethod
-    def target_rot(yaw: float) -> np.ndarray:
-        """Hand pointing down (its z axis = world -z), fingers closing along the block's y axis
-        turned by ``yaw``: columns x, y, z of the hand frame in world coordinates."""
-        c, s = np.cos(yaw), np.sin(yaw)
-        return np.array([[-c, -s, 0.0], [-s, c, 0.0], [0.0, 0.0, -1.0]])  # x = y cross z, y = (-s, c, 0), z = -z
-
-    def ik_step(self, p_star: np.ndarray, R_star: np.ndarray, max_step: float = 0.15) -> tuple[np.ndarray, float]:
-        """One damped least-squares step from the current state:
-        e = (p* - p, W_ROT * axis-angle(R* R^T)),  dq = J^T (J J^T + lambda^2 I)^-1 e.
-        Returns (dq (7,), |position error|)."""
-        m, d = self.model, self.data
-        p, R = self.tool()
-        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        mujoco.mj_jacSite(m, d, jp, jr, self.tcp)
-        J = np.concatenate([jp[:, self.vadr], W_ROT * jr[:, self.vadr]])  # (6, 7)
-        dR = R_star @ R.T
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, dR.ravel())
-        rot = np.zeros(3)
-        mujoco.mju_quat2Vel(rot, quat, 1.0)  # axis * angle
-        e = np.concatenate([p_star - p, W_ROT * rot])  # (6,)
-        dq = J.T @ np.linalg.solve(J @ J.T + IK_DAMPING ** 2 * np.eye(6), e)  # (7,)
-        n = np.abs(dq).max()
-        if n > max_step:
-            dq *= max_step / n
-        return dq, float(np.linalg.norm(p_star - p))
-
-    def solve_ik(self, p_star, yaw: float, q0=None, iters: int = 300, tol: float = 1e-3) -> np.ndarray:
-        """Joint angles that put the tool point at ``p_star``, hand down at ``yaw`` (kinematics
-        only, the simulation state is restored).  Raises UserError if the pose is out of reach."""
-        d = self.data
-        saved = d.qpos.copy()
-        q = self.arm_q() if q0 is None else np.asarray(q0, float).copy()
-        R_star = self.target_rot(yaw)
-        err = np.inf
-        for _ in range(iters):
-            d.qpos[self.qadr] = q
-            mujoco.mj_kinematics(self.model, d)
-            mujoco.mj_comPos(self.model, d)
-            dq, err = self.ik_step(np.asarray(p_star, float), R_star)
-            q = np.clip(q + dq, self.lo, self.hi)
-            if err < tol and np.abs(dq).max() < 1e-4:
-                break
-        d.qpos[:] = saved
-        mujoco.mj_forward(self.model, d)
-        if err > 0.02:
-            raise UserError(f"the arm cannot reach {np.round(p_star, 2).tolist()} (yaw {yaw:.2f}): "
-                            f"inverse kinematics stops {err:.2f} away")
-        return q
-
-    # -- the real camera ----------------------------------------------------------------------
-    def camera(self, noise: bool = True) -> np.ndarray:
-        """The real camera's image, uint8 (64, 64, 3): shadows, shiny materials, the arm in view,
-        rendered at 128 and downsampled as data.py does, then sensor noise."""
-        if self.real is None:
-            self.real = mujoco.Renderer(self.model, data.RENDER, data.RENDER)
-            self.real.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = True
-        self.real._gl_context.make_current()
-        self.real.update_scene(self.data, camera="real", scene_option=self.opt)
-        img = data.downsample2(self.real.render()[::-1])
-        if noise and self.look.noise > 0:
-            img = img + self.noise_rng.normal(0, self.look.noise, img.shape)
-        return np.clip(np.round(img), 0, 255).astype(np.uint8)
-
-    def camera_masks(self) -> np.ndarray:
-        """True visible masks of the active blocks in the real camera, bool (N, 64, 64) (for tests)."""
-        self.real.enable_segmentation_rendering()
-        self.real.update_scene(self.data, camera="real", scene_option=self.opt)
-        seg = self.real.render()[::-1][..., 0]
-        self.real.disable_segmentation_rendering()
-        geoms = self.model.body_geomadr[self.active]
-        full = (seg[None] == geoms[:, None, None]).astype(np.float32)
-        return data.downsample2(full.transpose(1, 2, 0)).transpose(2, 0, 1) > 0.5
-
-    def close(self) -> None:
-        super().close()
-        if self.real is not None:
-            self.real.close()
-            self.real = None
-
-    # -- blocks coming and going ------------------------------------------------------------------
-    def add_block(self, b: Block) -> int:
-        """Bring one more block into the scene (a free slot of its shape); returns its index."""
-        free = [body for body in self.slots[b.shape] if body not in self.active]
-        if not free:
-            raise UserError(f"no free {b.shape} in this SawyerWorld (capacity {self.capacity}): make it larger")
-        self.active.append(free[0])
-        self.shape_of.append(b.shape)
-        self.set_block(len(self.active) - 1, b)
-        mujoco.mj_forward(self.model, self.data)
-        return len(self.active) - 1
-
-    def _contacts_of(self, i: int) -> set[int]:
-        """Geoms touching active block ``i``."""
-        g = self.model.body_geomadr[self.active[i]]
-        out = set()
-        for c in self.data.contact[:self.data.ncon]:
-            if c.geom1 == g:
-                out.add(int(c.geom2))
-            elif c.geom2 == g:
-                out.add(int(c.geom1))
-        return out
-
-    # -- motion -----------------------------------------------------------------------------
-    def hand_yaw(self) -> float:
-        R = self.tool()[1]
-        return float(np.arctan2(-R[0, 1], R[1, 1]))
-
-    def tick(self, p_star, yaw: float, grip: float) -> float:
-        """One control tick: a DLS step towards (p_star, yaw) into the servo targets, then 10 ms of
-        physics.  Returns the position error before the step."""
-        dq, err = self.ik_step(np.asarray(p_star, float), self.target_rot(yaw), max_step=0.05)
-        self.data.ctrl[self.act] = np.clip(self.arm_q() + dq, self.lo, self.hi)
-        self.data.ctrl[self.grip_act] = grip
-        mujoco.mj_step(self.model, self.data, nstep=int(round(CTRL_DT / self.model.opt.timestep)))
-        if self.recording is not None and len(self.recording) < 400 and self._t % 25 == 0:
-            self.recording.append(self.camera())
-        self._t += 1
-        return err
-
-    def move(self, p, yaw: float, grip: float, speed: float = SPEED, tol: float = 0.03, stop=None,
-             timeout: float = 8.0) -> bool:
-        """Move the tool point along a straight line to ``p`` (hand yaw and gripper interpolated
-        alongside) at ``speed``; ``stop()`` -> True ends the move early.  Returns whether ``p``
-        was reached within ``tol``."""
-        p0, y0 = self.tool()[0], self.hand_yaw()
-        p = np.asarray(p, float)
-        n = max(int(np.linalg.norm(p - p0) / speed / CTRL_DT), int(abs(yaw - y0) / 1.5 / CTRL_DT), 1)
-        g0 = float(self.data.ctrl[self.grip_act[0]])
-        for k in range(int(n + timeout / CTRL_DT)):
-            f = min((k + 1) / n, 1.0)
-            self.tick(p0 + f * (p - p0), y0 + f * (yaw - y0), g0 + f * (grip - g0))
-            if stop is not None and stop():
-                return False
-            if f >= 1.0 and np.linalg.norm(self.tool()[0] - p) < tol and np.abs(self.data.qvel[self.vadr]).max() < 0.05:
-                return True
-        return False
-
-    def joint_move(self, q, grip: float, seconds: float = 1.0) -> None:
-        """Interpolate the servo targets to joint angles ``q`` (no IK), then hold briefly."""
-        q0 = self.arm_q()
-        n = max(int(seconds / CTRL_DT), 1)
-        for k in range(n + 20):
-            f = min((k + 1) / n, 1.0)
-            self.data.ctrl[self.act] = q0 + f * (q - q0)
-            self.data.ctrl[self.grip_act] = grip
-            mujoco.mj_step(self.model, self.data, nstep=int(round(CTRL_DT / self.model.opt.timestep)))
-            if f >= 1.0 and np.abs(self.data.qvel[self.vadr]).max() < 0.05:
-                break
-
-    def wait(self, seconds: float, grip: float) -> None:
-        p, y = self.tool()[0], self.hand_yaw()
-        for _ in range(int(seconds / CTRL_DT)):
-            self.tick(p, y, grip)
-
-    def check_action(self, a: np.ndarray) -> None:
-        """Refuse, with a clear message, an action the arm cannot carry out."""
-        shape = SHAPES[int(a[0])]
-        if shape not in PICKABLE:
-            raise UserError(f"the arm cannot pick a {shape}: its parallel gripper holds only "
-                            f"{' and '.join(PICKABLE)} (a pyramid has no two parallel faces)")
-        for name, v in zip(("x", "y", "z"), a[1:4]):
-            lo, hi = WORKSPACE[name]
-            if not lo - 0.01 <= v <= hi + 0.01:  # a block at rest sits ~1e-3 below its nominal height
-                raise UserError(f"action {name} = {v:.3f} is outside the arm's workspace [{lo}, {hi}] "
-                                f"(WORKSPACE in sawyer_sim.py)")
-
-    def pick_and_place(self, a: np.ndarray, settle_steps: int = 1000) -> dict:
-        """Fetch the block of the action's shape and colour from the supply area, carry it to the
-        action's position and yaw, release it, and let the scene settle.  Returns a record with
-        the block's index, where it was let go and where it came to rest."""
-        self.check_action(a)
-        b = Block(SHAPES[int(a[0])], [SUPPLY[0], SUPPLY[1], data.FLOOR_Z + data.HALF[SHAPES[int(a[0])]][2]],
-                  data.yaw_quat(0.0), np.clip(a[5:8], 0, 1))
-        i = self.add_block(b)
-        target = np.asarray(a[1:4], float)
-        yaw = float(a[4]) if b.shape == "cube" else 0.0
-        if b.shape == "cube":  # a cube looks the same every quarter turn: turn the hand at most 45 degrees
-            yaw = (yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
-        others = [j for j in range(len(self.active)) if j != i]
-        top = max([self.data.qpos[self._qadr(self.active[j])[0] + 2] + 0.57 for j in others] + [0.0])
-        carry = float(np.clip(max(top + 0.65, target[2] + 0.3, 1.0), None, 3.1))
-        pick = b.pos.copy()
-        self.joint_move(self.q_home, OPEN, 0.6)  # the same arm configuration every time
-        ok = self.move(pick + [0, 0, 0.9], 0.0, OPEN)
-        ok &= self.move(pick, 0.0, OPEN, speed=1.5)
-        self.wait(0.3, CLOSED)
-        self.move(pick + [0, 0, 0.9], 0.0, CLOSED, speed=1.5)
-        self.move([pick[0], pick[1], carry], 0.0, CLOSED)
-        self.move([target[0], target[1], carry], yaw, CLOSED)
-        touched = lambda: bool(self._contacts_of(i) - self.arm_geoms)  # the held block touches a block or the floor
-        self.move(target, yaw, CLOSED, speed=1.0, stop=touched, timeout=2.0)
-        released_at = self.blocks()[i]
-        self.wait(0.4, OPEN)
-        p = self.tool()[0]
-        self.move([p[0], p[1], max(p[2] + 0.7, carry)], yaw, OPEN, speed=1.5)
-        self.move(HOME, 0.0, OPEN)
-        self.settle(max_steps=settle_steps)
-        held = np.hypot(*(released_at.pos[:2] - b.pos[:2])) > 0.5  # it left the supply area
-        return dict(index=i, released=released_at, rest=self.blocks()[i], grasped=bool(held))
-
-
+# ==============================================================================================
+# ALGO LOGIC: Section 4.4, the method
+# ==============================================================================================
 # ----------------------------------------------------------------------------------------------
 # Segmentation of camera images (Sec. 4.4): colour filter, components, mean colour, nearest mask
 # ----------------------------------------------------------------------------------------------
@@ -596,16 +265,6 @@ class MaskIndex:
         return np.unpackbits(self.bits[best], axis=1).reshape(-1, data.IMG, data.IMG).astype(bool)
 
 
-@dataclass
-class SegConfig:
-    sat_min: float = 0.22
-    val_min: float = 0.25
-    chroma_tol: float = 0.08
-    min_pixels: int = 20
-    mean_fill: bool = True
-    nn_masks: bool = True
-
-
 def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None) -> tuple[np.ndarray, np.ndarray]:
     """A camera image -> its object segments as the model sees them: (segments uint8 (K, 64, 64, 3),
     masks bool (K, 64, 64)).  Steps 1-4 of the module docstring; ``seg.mean_fill`` and
@@ -634,11 +293,13 @@ def features(a: np.ndarray) -> torch.Tensor:
     >>> tuple(features(np.zeros((2, 8))).shape)
     (2, 10)
     """
-    a = np.asarray(a, float).reshape(-1, 8)
+    a = np.asarray(a, float).reshape(-1, 8)  # (M, A)
     lo = np.array([WORKSPACE[k][0] for k in "xyz"])
     hi = np.array([WORKSPACE[k][1] for k in "xyz"])
-    xyz = 2 * (a[:, 1:4] - lo) / (hi - lo) - 1
-    f = np.concatenate([(a[:, :1] == 0), (a[:, :1] == 1), xyz, np.sin(4 * a[:, 4:5]), np.cos(4 * a[:, 4:5]), a[:, 5:8]], 1)
+    xyz = 2 * (a[:, A_XYZ] - lo) / (hi - lo) - 1  # (M, 3)
+    shape, yaw = a[:, [A_SHAPE]], a[:, [A_YAW]]  # (M, 1) each
+    cube, rect = shape == SHAPES.index("cube"), shape == SHAPES.index("horizontal_rectangle")
+    f = np.concatenate([cube, rect, xyz, np.sin(4 * yaw), np.cos(4 * yaw), a[:, A_RGB]], 1)  # (M, 10)
     return torch.as_tensor(f, dtype=torch.float32)
 
 
@@ -663,8 +324,8 @@ def held_views(n_blocks: int = 16, positions: int = 100, seed: int = 0, cache: s
     rectangles, random colours) at ``positions`` random poses in the workspace, the arm posed by
     inverse kinematics.  Returns images uint8 (P, 64, 64, 3), the held block's true mask in the
     camera (P, 64, 64) (only to pick its segment) and the actions read off the gripper (P, 8).
-    Cached: it does not depend on the model."""
-    path = Path(cache) / f"held_{n_blocks}x{positions}_seed{seed}.npz"
+    Cached: it does not depend on the model (the name's "m0": masks by data.visible_masks' rule)."""
+    path = Path(cache) / f"held_{n_blocks}x{positions}_seed{seed}_m0.npz"
     if path.exists():
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
@@ -687,7 +348,7 @@ def held_views(n_blocks: int = 16, positions: int = 100, seed: int = 0, cache: s
             mujoco.mj_forward(w.model, w.data)
             imgs.append(w.camera())
             masks.append(w.camera_masks()[0])
-            acts.append([SHAPES.index(shape), *p, yaw % np.pi, *rgb])
+            acts.append([SHAPES.index(shape), *p, yaw % np.pi, *rgb])  # (A,): shape id, x, y, z, yaw, r, g, b
             prog.update(k * positions + j + 1)
     w.close()
     out = dict(images=np.stack(imgs), masks=np.stack(masks), actions=np.array(acts, float))
@@ -708,8 +369,7 @@ def embedder_targets(views: dict, learned, seg: SegConfig, index) -> tuple[np.nd
         if iou.max() > 0.3:
             keep.append(i)
             S.append(segs[int(iou.argmax())])
-    from perceive import images as to_images
-    o = learned.percept(to_images(np.stack(S))[:, None])[:, 0]  # (P', D)
+    o = learned.percept(images(np.stack(S))[:, None])[:, 0]  # (P', D)
     return views["actions"][keep], o
 
 
@@ -746,67 +406,6 @@ def train_embedder(actions: np.ndarray, o: torch.Tensor, seconds: float = 120.0,
 # ----------------------------------------------------------------------------------------------
 # Planning: Algorithm 1 with the embedder and the two extra objective terms
 # ----------------------------------------------------------------------------------------------
-@dataclass
-class SawyerConfig:
-    """Build goal towers with the simulated Sawyer from camera images (Sec. 4.4)."""
-    eval: bool = False
-    "build every goal of --goals with the arm and score them; last line `sawyer built n/N`"
-    true_actions: bool = False
-    "instead of planning: pick and place every goal block at its true pose; how often within --place-tol"
-    make_goals: bool = False
-    "(re)write the goal set --goals: 20 random stable structures (seed 2019) + 5 bridge goals"
-    checkpoint: str = "results/o2p2_medium.pt"
-    "trained O2P2 weights (train.load_model)"
-    goals: str = "goals/sawyer"
-    "the goal set (made with --make-goals if missing)"
-    limit: int = 0
-    "build at most this many goals (0 = all)"
-    out: str = "results/sawyer_eval"
-    "output prefix: PREFIX.json, PREFIX.png (goal | final camera image), and results/sawyer_strip.png"
-    embedder: bool = True
-    "the embedder replaces Algorithm 1 lines 6-8 (else: render each sample in the training world, as plan.py)"
-    extra_terms: bool = True
-    "add the pixel L2 terms (observed vs rendered segment, rendered before vs after physics) to the cost"
-    nn_masks: bool = True
-    "segmentation step 4: replace each mask by its nearest training mask"
-    mean_fill: bool = True
-    "segmentation step 3: fill each segment with its mean colour"
-    w_obs: float = 10.0
-    "weight of L2(f_render(o_bar), s_goal) (mean squared pixel error of [0, 1] pixels, times the mean distance between goal objects)"
-    w_move: float = 10.0
-    "weight of L2(f_render(o_m), f_render(o_bar)) (same units)"
-    extra_frac: float = 0.25
-    "the pixel terms are rendered for this best fraction (by object distance) of each CEM batch; the rest get the batch's largest value"
-    iters: int = 3
-    "CEM iterations per action (paper 5)"
-    samples: int = 200
-    "CEM samples per iteration (paper 1000)"
-    elite_frac: float = 0.1
-    "CEM elite fraction (paper 0.1)"
-    embed_blocks: int = 10
-    "blocks in the embedder's data (half cubes, half rectangles)"
-    embed_positions: int = 100
-    "poses per block (the paper: 100)"
-    embed_steps: int = 3000
-    "Adam steps (batch 128) of the embedder"
-    embed_seconds: float = 120.0
-    "wall-clock cap on the embedder's training"
-    mask_pairs: int = 1200
-    "training pairs whose masks the nearest-neighbour step searches (generated once into data/sawyer_masks_N)"
-    threshold: float = 0.2
-    "a build succeeds when every shape matches and the largest matched error is below this"
-    place_tol: float = 0.1
-    "with --true-actions: a placement counts when the block rests within this of its target (max over x, y, z)"
-    threads: int = 1
-    "torch CPU threads"
-    seed: int = 0
-    "goal j is planned with numpy Generator([seed, j])"
-
-
-PRESETS = {"tiny": dict(limit=2, samples=60, iters=2, embed_steps=300),
-           "paper": dict(iters=5, samples=1000)}
-
-
 class CubeRectDist:
     """CEM's distribution over actions, as plan.ActionDist, restricted to the shapes the arm can pick."""
 
@@ -832,8 +431,8 @@ class Builder:
     """Everything one evaluation shares: the model, the arm's world, the mask index, the embedder."""
 
     def __init__(self, cfg: SawyerConfig, quiet: bool = False):
-        import train
-        self.plan, self.cfg = plan, cfg
+        import train  # the loader only; train.py does not import this file
+        self.cfg = cfg
         torch.set_num_threads(cfg.threads)
         model = train.load_model(cfg.checkpoint)
         self.model = model
@@ -853,14 +452,13 @@ class Builder:
     def observe_camera(self) -> torch.Tensor:
         """Line 3 (and the goal): the real camera image, segmented (steps 1-4), as the model's
         input (K, 3, 64, 64)."""
-        from perceive import images
         segs, _ = segment(self.world.camera(), self.seg, self.index)
         return images(segs) if len(segs) else torch.zeros(0, 3, data.IMG, data.IMG)
 
     @torch.no_grad()
     def build(self, goal: dict, rng: np.random.Generator, record: bool = False) -> dict:
         """Show the goal to the camera, then plan and build it with the arm.  Returns a record."""
-        plan, cfg, w = self.plan, self.cfg, self.world
+        cfg, w = self.cfg, self.world
         for b in goal["blocks"]:
             if b.shape not in PICKABLE:
                 raise UserError(f"goal {goal['id']} has a {b.shape}: the arm picks only {' and '.join(PICKABLE)}")
@@ -916,135 +514,384 @@ class Builder:
                     n_goal=len(goal["blocks"]), n_segments=len(S_goal), n_built=len(built),
                     plan_seconds_per_action=plan_s[0] / max(len(steps), 1), exec_seconds=t_exec[0],
                     seconds=time.perf_counter() - t0, goal_image=goal_img, final_image=w.camera(), frames=frames,
-                    actions=[dict(shape=SHAPES[int(st["action"][0])], xyz=st["action"][1:4].round(3).tolist(),
-                                  yaw=round(float(st["action"][4]), 3), rgb=st["action"][5:8].round(3).tolist(),
+                    actions=[dict(shape=SHAPES[int(st["action"][A_SHAPE])], xyz=st["action"][A_XYZ].round(3).tolist(),
+                                  yaw=round(float(st["action"][A_YAW]), 3), rgb=st["action"][A_RGB].round(3).tolist(),
                                   d=st["d"]) for st in steps],
                     built=[b.to_json() for b in built])
 
 
-# ----------------------------------------------------------------------------------------------
-# Goals, evaluation, pick and place alone
-# ----------------------------------------------------------------------------------------------
-def make_goals(folder: str = "goals/sawyer", n_random: int = 15, seed: int = 2019, quiet: bool = False) -> Path:
-    """25 goals of cubes and rectangles, 2 to 5 blocks: ``n_random`` from data.random_goal (numpy
-    Generator(seed), block counts 2, 3, 4, 5 in turn; a structure with a block outside WORKSPACE
-    is drawn again), then the shared bridge goals (5 blocks, cubes and rectangles only).  Written
-    as a goal set (goals.json, <id>.png = the training camera's image, masks.npz)."""
-    rng = np.random.default_rng(seed)
-    goals = []
-    inside = lambda b: all(WORKSPACE[k][0] - 0.01 <= v <= WORKSPACE[k][1] + 0.01 for k, v in zip("xyz", b.pos))  # resting blocks sink ~1e-3
-    shapes = data.SHAPES
-    data.SHAPES = PICKABLE  # random_goal draws each block's shape from data.SHAPES: give it the two the arm picks
-    try:
-        while len(goals) < n_random:
-            n = 2 + len(goals) % 4
-            g = data.random_goal(rng, n)
-            if all(b.shape in PICKABLE and inside(b) for b in g["blocks"]):
-                goals.append({**g, "id": len(goals)})
-                if not quiet:
-                    print(f"goal {len(goals) - 1}: {n} blocks", flush=True)
-    finally:
-        data.SHAPES = shapes
-        data.scene_world.__defaults__[-1].clear()  # its cached worlds were made with the two shapes only
-    for g in data.load_goals("goals/bridge"):
-        if len(goals) < 25 and all(b.shape in PICKABLE and inside(b) for b in g["blocks"]):
-            goals.append({"id": len(goals), "blocks": g["blocks"], "image": g["image"], "masks": g["masks"]})
-    out = data.save_goal_set(goals, folder)
-    meta = json.loads((out / "goals.json").read_text())
-    meta["source"] = (f"sawyer_sim.make_goals: goals 0-{n_random - 1} from data.random_goal (numpy Generator({seed}), "
-                      f"cubes and rectangles only), goals {n_random}-{len(goals) - 1} = goals/bridge (the public towers)")
-    data.write_json(out / "goals.json", meta)
-    return out
+# ==============================================================================================
+# The simulated arm: it stands in for the robot (Sawyer) of Sec. 4.4.  Not the method: the world
+# the method acts in, as data.World is for Sec. 4.1.
+# ==============================================================================================
+SCALE = 5.0  # the arm is Sawyer x 5
+BASE = np.array([0.4, -2.1, data.FLOOR_Z])  # the arm's base, behind the block world
+SUPPLY = np.array([3.2, -0.4])  # where the next block waits (out of the camera's view)
+TCP_Z = 0.57  # the tool point, on the hand's axis: where a held block's centre is (top 0.05 below the palm)
+IK_DAMPING = 0.05
+W_ROT = 0.5  # weight of the rotation error (radians) against position error (units)
+SPEED = 3.5  # units / s of the tool point
+CTRL_DT = 0.01  # control tick (5 physics steps)
+OPEN, CLOSED = 0.55, 0.25  # finger targets: half-opening of the gripper (block half-width 0.4)
+HOME = np.array([2.0, -1.6, 2.6])  # tool point when waiting (behind the blocks, high)
+BLOCK_DENSITY = 100.0  # data.py: 1000 (MuJoCo default); a 0.8 cube weighs 51 here, not 512, so friction can hold it
+ARM_JOINTS = [f"j{i}" for i in range(7)]
 
 
-def load_sawyer_goals(cfg: SawyerConfig) -> list[dict]:
-    if not (Path(cfg.goals) / "goals.json").exists():
-        if cfg.goals != "goals/sawyer":
-            raise UserError(f"no goals.json in {cfg.goals}: make the set with `python sawyer_sim.py --make-goals`")
-        make_goals(cfg.goals)
-    goals = data.load_goals(cfg.goals)[: cfg.limit or None]
-    for g in goals:
-        for b in g["blocks"]:
-            if b.shape not in PICKABLE:
-                raise UserError(f"{cfg.goals}, goal {g['id']}: a {b.shape}, which the arm cannot pick "
-                                f"(its parallel gripper holds only {' and '.join(PICKABLE)})")
-    return goals
+def arm_xml() -> str:
+    """MJCF of the arm: Sawyer's kinematic chain j0..j6 with its link proportions x SCALE."""
+    s = SCALE
+    grey = 'material="arm"'
+    dark = 'material="arm_dark"'
+    r = 0.06 * s  # link radius
+    return f"""
+    <body name="pedestal" childclass="arm" pos="{BASE[0]} {BASE[1]} {BASE[2]}">
+      <geom type="cylinder" size="{0.09 * s} {0.15 * s}" pos="0 0 {0.15 * s}" {dark}/>
+      <body name="l0" pos="0 0 {0.30 * s}" gravcomp="1">
+        <joint name="j0" axis="0 0 1" range="-3.05 3.05" damping="2000" armature="50"/>
+        <geom type="cylinder" size="{0.075 * s} {0.04 * s}" pos="0 0 {0.04 * s}" {grey}/>
+        <geom type="capsule" fromto="0 0 {0.08 * s} {0.081 * s} 0 {0.237 * s}" size="{r}" {grey}/>
+        <body name="l1" pos="{0.081 * s} 0 {0.237 * s}" gravcomp="1">
+          <joint name="j1" axis="0 1 0" range="-3.0 2.2" damping="2000" armature="50"/>
+          <geom type="sphere" size="{1.2 * r}" {dark}/>
+          <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{r}" {grey}/>
+          <body name="l2" pos="{0.2 * s} 0 0" gravcomp="1">
+            <joint name="j2" axis="1 0 0" range="-3.04 3.04" damping="1000" armature="30"/>
+            <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{0.9 * r}" {grey}/>
+            <body name="l3" pos="{0.2 * s} 0 0" gravcomp="1">
+              <joint name="j3" axis="0 1 0" range="-3.04 3.04" damping="1000" armature="30"/>
+              <geom type="sphere" size="{1.05 * r}" {dark}/>
+              <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{0.8 * r}" {grey}/>
+              <body name="l4" pos="{0.2 * s} 0 0" gravcomp="1">
+                <joint name="j4" axis="1 0 0" range="-2.98 2.98" damping="500" armature="20"/>
+                <geom type="capsule" fromto="0 0 0 {0.2 * s} 0 0" size="{0.7 * r}" {grey}/>
+                <body name="l5" pos="{0.2 * s} 0 0" gravcomp="1">
+                  <joint name="j5" axis="0 1 0" range="-2.98 2.98" damping="500" armature="20"/>
+                  <geom type="sphere" size="{0.8 * r}" {dark}/>
+                  <geom type="capsule" fromto="0 0 0 {0.12 * s} 0 0" size="{0.6 * r}" {grey}/>
+                  <body name="hand" pos="{0.17 * s} 0 0" xyaxes="0 0 -1 0 1 0" gravcomp="1">
+                    <joint name="j6" axis="0 0 1" range="-4.71 4.71" damping="300" armature="10"/>
+                    <geom name="palm" type="box" size="0.3 0.7 0.06" pos="0 0 0.06" {dark}/>
+                    <site name="tcp" pos="0 0 {TCP_Z}" size="0.03"/>
+                    <body name="finger_a" pos="0 0 0.12" gravcomp="1">
+                      <joint name="fa" type="slide" axis="0 1 0" range="0.2 0.62" damping="200"/>
+                      <geom name="finger_a" type="box" size="0.12 0.05 0.27" pos="0 0.05 0.27" friction="1.5 0.02 0.001" {dark}/>
+                    </body>
+                    <body name="finger_b" pos="0 0 0.12" gravcomp="1">
+                      <joint name="fb" type="slide" axis="0 -1 0" range="0.2 0.62" damping="200"/>
+                      <geom name="finger_b" type="box" size="0.12 0.05 0.27" pos="0 -0.05 0.27" friction="1.5 0.02 0.001" {dark}/>
+                    </body>
+                  </body>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>"""
 
 
-def evaluate(cfg: SawyerConfig) -> dict:
-    """Build every goal; write OUT.json, OUT.png (goal | final camera image) and the frame strip."""
-    t_start = time.time()
-    goals = load_sawyer_goals(cfg)
-    builder = Builder(cfg)
-    prog = data.Progress(len(goals), unit="goals", name="sawyer", every=0.0)
-    results, pics = [], []
-    for j, g in enumerate(goals):
-        r = builder.build(g, np.random.default_rng([cfg.seed, j]), record=j == 0)
-        if j == 0 and r["frames"]:
-            f = r["frames"]
-            pick = np.linspace(0, len(f) - 1, min(12, len(f))).round().astype(int)
-            data.write_png("results/sawyer_strip.png",
-                           data.image_grid([[r["goal_image"]] + [f[i] for i in pick]]).repeat(2, 0).repeat(2, 1))
-        pics.append(np.concatenate([r["goal_image"], plan.frame(r["final_image"], r["success"])], 1))
-        results.append({k: v for k, v in r.items() if k not in ("goal_image", "final_image", "frames")})
-        n_ok = sum(x["success"] for x in results)
-        prog.update(j + 1, built=f"{n_ok}/{j + 1}", segs=f"{r['n_segments']}/{r['n_goal']}",
-                    err=float(min(r["max_error"], 99.0)), s_plan=r["plan_seconds_per_action"])
-    n_ok = sum(r["success"] for r in results)
-    n_act = sum(len(r["actions"]) for r in results)
-    summary = dict(built=n_ok, n=len(results), paper="17/25",
-                   plan_seconds_per_action=sum(r["plan_seconds_per_action"] * len(r["actions"]) for r in results) / max(n_act, 1),
-                   segments_match=sum(r["n_segments"] == r["n_goal"] for r in results),
-                   embedder_loss=[builder.embed_loss[0], builder.embed_loss[-1]] if builder.embed_loss else None,
-                   seconds=time.time() - t_start, config=asdict(cfg), goals=results)
-    data.write_json(cfg.out + ".json", summary)
-    data.write_png(cfg.out + ".png", data.image_grid([pics[i:i + 5] for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
-    print(f"wrote {cfg.out}.json, {cfg.out}.png (goal | final camera image, green = built)"
-          + (", results/sawyer_strip.png" if results else ""))
-    print(f"seconds/planned action {summary['plan_seconds_per_action']:.2f} (CEM {cfg.iters} x {cfg.samples}, "
-          f"{'embedder' if cfg.embedder else 'rendering path'}); segment count right on {summary['segments_match']}/{len(results)} goals; "
-          f"{summary['seconds']:.0f}s in all")
-    print(f"sawyer built {n_ok}/{len(results)}")
-    return summary
+def arm_actuators() -> str:
+    kp = {"j0": 4e5, "j1": 6e5, "j2": 3e5, "j3": 4e5, "j4": 1.5e5, "j5": 1.5e5, "j6": 8e4}
+    s = "".join(f'<position name="a_{j}" joint="{j}" kp="{kp[j]}" kv="{kp[j] / 10}" ctrlrange="-5 5"/>' for j in ARM_JOINTS)
+    s += '<position name="a_fa" joint="fa" kp="40000" kv="2000" ctrlrange="0 1" forcerange="-12000 12000"/>'
+    s += '<position name="a_fb" joint="fb" kp="40000" kv="2000" ctrlrange="0 1" forcerange="-12000 12000"/>'
+    return s
 
 
-def true_actions(cfg: SawyerConfig) -> dict:
-    """Pick and place alone: every goal's blocks, bottom up, at their true poses (data.true_action).
-    Counts the placements that come to rest within ``place_tol`` (max over x, y, z) of the target."""
-    goals = load_sawyer_goals(cfg)
-    w = SawyerWorld(6)
-    errs, built = [], 0
-    t0 = time.time()
-    for g in goals:
-        w.reset([])
-        for b in sorted(g["blocks"], key=lambda b: b.pos[2]):
-            r = w.pick_and_place(data.true_action(b))
-            errs.append(float(np.abs(r["rest"].pos - b.pos).max()))
-        built += plan.score_build(g["blocks"], w.blocks(), cfg.threshold)["success"]
-    ok = sum(e < cfg.place_tol for e in errs)
-    out = dict(placements=len(errs), within_tol=ok, tol=cfg.place_tol, median_error=float(np.median(errs)),
-               goals_built=built, n_goals=len(goals), seconds_per_pick_and_place=(time.time() - t0) / max(len(errs), 1),
-               errors=errs)
-    data.write_json("results/sawyer_true_actions.json", out)
-    print(f"pick and place with the true actions: {ok}/{len(errs)} blocks within {cfg.place_tol} of their target "
-          f"(median error {out['median_error']:.3f}); goals built {built}/{len(goals)}; "
-          f"{out['seconds_per_pick_and_place']:.2f}s per pick and place")
-    return out
+@dataclass
+class Look:
+    """How the 'real' camera and scene look (the training world: see data.py)."""
+    cam_pos: tuple = (0.08, 5.1, 1.05)
+    pitch_deg: float = 1.0  # tilted down
+    yaw_deg: float = 1.0  # turned towards +x (image right)
+    fovy: float = 46.0
+    specular: float = 0.5
+    shininess: float = 0.5
+    emission: float = 0.1
+    noise: float = 3.0  # sensor noise sigma, 0-255 scale
 
 
-def main(argv=None):
-    cfg = data.cli(SawyerConfig, PRESETS, argv, description=__doc__.split("\n")[0])
-    if cfg.iters < 1 or cfg.samples < 2 or not 0 < cfg.extra_frac <= 1:
-        raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
-    if cfg.make_goals:
-        print(f"wrote {make_goals(cfg.goals)}")
-    elif cfg.true_actions:
-        true_actions(cfg)
-    elif cfg.eval:
-        evaluate(cfg)
-    else:
-        raise UserError("nothing to do: use --eval, --true-actions or --make-goals (see --help)")
+def sawyer_scene(look: Look = Look()) -> data.Scene:
+    """What the arm's world adds to data.py's block world (same meshes, floor plane, back wall,
+    physics; no side walls, so the arm and the supply area fit): the arm, the 'real' materials and
+    lights, and the second camera ``real`` beside the training camera ``cam``."""
+    # the real camera: the training camera (x axis = world +x, y axis = world -z, looking along -y)
+    # turned by yaw about world z (towards +x, image right) and tilted down by pitch about world x
+    yaw, pitch = np.radians(look.yaw_deg), np.radians(look.pitch_deg)
+    Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    Rx = np.array([[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]])
+    xaxis, yaxis = Rz @ Rx @ np.array([1.0, 0, 0]), Rz @ Rx @ np.array([0, 0, -1.0])
+    cx, cy, cz = look.cam_pos
+    return data.Scene(
+        name="o2p2 sawyer world",
+        block_material=f'specular="{look.specular}" shininess="{look.shininess}" emission="{look.emission}"',
+        block_density=BLOCK_DENSITY,
+        floor='<material name="floor" rgba="0.85 0.84 0.82 1" emission="0.1" specular="0.2"/>',
+        floor_size=6.0,
+        lights='<light diffuse="0.85 0.82 0.75" specular="0.3 0.3 0.3" dir="-0.35 -0.8 -0.5" pos="3 4 4" castshadow="true"/>'
+               '<light diffuse="0.6 0.6 0.65" specular="0.1 0.1 0.1" dir="0 -1 -0.1" pos="0 4 1" castshadow="false"/>',
+        side_walls=False,
+        option='<flag multiccd="enable"/>',
+        visual='<headlight ambient="0.1 0.1 0.1" diffuse="0.3 0.3 0.3"/>',
+        default='<default class="arm"><geom contype="2" conaffinity="1" friction="1 0.005 0.0001"/></default>',
+        assets='<material name="arm" rgba="0.55 0.55 0.57 1" specular="0.6" shininess="0.6"/>'
+               '<material name="arm_dark" rgba="0.15 0.15 0.16 1" specular="0.4" shininess="0.4"/>',
+        cameras=f'<camera name="real" pos="{cx} {cy} {cz}" xyaxes="{" ".join(f"{v:.6f}" for v in (*xaxis, *yaxis))}" '
+                f'fovy="{look.fovy}"/>',
+        bodies=arm_xml(),
+        actuators=arm_actuators())
 
 
-if __name__ == "__main__":
-    data.main_guard(main)
+class SawyerWorld(World):
+    """data.World's block world with the arm in it.  ``reset`` / ``blocks`` / ``settle`` /
+    ``render`` (the training camera) work as in data.World; ``camera()`` is the real camera."""
+
+    def __init__(self, capacity: dict[str, int] | int = 6, look: Look = Look(), seed: int = 0):
+        super().__init__(capacity, shadows=False, scene=sawyer_scene(look))  # the training camera's renders stay as data.World's
+        self.look = look
+        self.noise_rng = np.random.default_rng([seed, 99])
+        m = self.model
+        self.qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.vadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.fadr = [m.jnt_qposadr[m.joint(f).id] for f in ("fa", "fb")]
+        self.lo, self.hi = m.jnt_range[[m.joint(j).id for j in ARM_JOINTS]].T
+        self.tcp = m.site("tcp").id
+        self.hand = m.body("hand").id
+        self.act = np.array([m.actuator(f"a_{j}").id for j in ARM_JOINTS])
+        self.grip_act = [m.actuator("a_fa").id, m.actuator("a_fb").id]
+        self.arm_geoms = set(np.flatnonzero(m.geom_bodyid >= m.body("l0").id).tolist()) - \
+            set(m.body_geomadr[[b for s in self.slots.values() for b in s]].tolist())
+        self.real = None  # the real camera's renderer (shadows on)
+        self.q_home = None
+        self.recording: list[np.ndarray] | None = None  # set to [] to record camera frames while moving
+        self._t = 0
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self, blocks: list[Block]) -> None:
+        """Blocks in the scene, arm at home, gripper open, everything at rest."""
+        super().reset(blocks)  # goal states may be shown whatever their shapes; only picking refuses
+        self.home()
+
+    def home(self) -> None:
+        """Put the arm (kinematically) at its home pose, gripper open, servos holding it."""
+        if self.q_home is None:
+            self.q_home = self.solve_ik(HOME, 0.0, q0=np.array([0, -0.6, 0, 1.2, 0, 1.0, 0.0]))
+        self.set_arm(self.q_home, OPEN)
+
+    def set_arm(self, q: np.ndarray, grip: float) -> None:
+        d = self.data
+        d.qpos[self.qadr] = q
+        d.qvel[self.vadr] = 0
+        for a in self.fadr:
+            d.qpos[a] = grip
+        d.ctrl[self.act] = q
+        d.ctrl[self.grip_act] = grip
+        mujoco.mj_forward(self.model, d)
+
+    def arm_q(self) -> np.ndarray:
+        return self.data.qpos[self.qadr].copy()
+
+    def tool(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tool point position (3,) and hand rotation matrix (3, 3)."""
+        return self.data.site_xpos[self.tcp].copy(), self.data.xmat[self.hand].reshape(3, 3).copy()
+
+    # -- inverse kinematics -------------------------------------------------------------------
+    @staticmethod
+    def target_rot(yaw: float) -> np.ndarray:
+        """Hand pointing down (its z axis = world -z), fingers closing along the block's y axis
+        turned by ``yaw``: columns x, y, z of the hand frame in world coordinates."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.array([[-c, -s, 0.0], [-s, c, 0.0], [0.0, 0.0, -1.0]])  # x = y cross z, y = (-s, c, 0), z = -z
+
+    def ik_step(self, p_star: np.ndarray, R_star: np.ndarray, max_step: float = 0.15) -> tuple[np.ndarray, float]:
+        """One damped least-squares step from the current state:
+        e = (p* - p, W_ROT * axis-angle(R* R^T)),  dq = J^T (J J^T + lambda^2 I)^-1 e.
+        Returns (dq (7,), |position error|)."""
+        m, d = self.model, self.data
+        p, R = self.tool()
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, jr, self.tcp)
+        J = np.concatenate([jp[:, self.vadr], W_ROT * jr[:, self.vadr]])  # (6, 7)
+        dR = R_star @ R.T
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, dR.ravel())
+        rot = np.zeros(3)
+        mujoco.mju_quat2Vel(rot, quat, 1.0)  # axis * angle
+        e = np.concatenate([p_star - p, W_ROT * rot])  # (6,)
+        dq = J.T @ np.linalg.solve(J @ J.T + IK_DAMPING ** 2 * np.eye(6), e)  # (7,)
+        n = np.abs(dq).max()
+        if n > max_step:
+            dq *= max_step / n
+        return dq, float(np.linalg.norm(p_star - p))
+
+    def solve_ik(self, p_star, yaw: float, q0=None, iters: int = 300, tol: float = 1e-3) -> np.ndarray:
+        """Joint angles that put the tool point at ``p_star``, hand down at ``yaw`` (kinematics
+        only, the simulation state is restored).  Raises UserError if the pose is out of reach."""
+        d = self.data
+        saved = d.qpos.copy()
+        q = self.arm_q() if q0 is None else np.asarray(q0, float).copy()
+        R_star = self.target_rot(yaw)
+        err = np.inf
+        for _ in range(iters):
+            d.qpos[self.qadr] = q
+            mujoco.mj_kinematics(self.model, d)
+            mujoco.mj_comPos(self.model, d)
+            dq, err = self.ik_step(np.asarray(p_star, float), R_star)
+            q = np.clip(q + dq, self.lo, self.hi)
+            if err < tol and np.abs(dq).max() < 1e-4:
+                break
+        d.qpos[:] = saved
+        mujoco.mj_forward(self.model, d)
+        if err > 0.02:
+            raise UserError(f"the arm cannot reach {np.round(p_star, 2).tolist()} (yaw {yaw:.2f}): "
+                            f"inverse kinematics stops {err:.2f} away")
+        return q
+
+    # -- the real camera ----------------------------------------------------------------------
+    def camera(self, noise: bool = True) -> np.ndarray:
+        """The real camera's image, uint8 (64, 64, 3): shadows, shiny materials, the arm in view,
+        rendered at 128 and downsampled as data.py does, then sensor noise."""
+        if self.real is None:
+            self.real = mujoco.Renderer(self.model, data.RENDER, data.RENDER)
+            self.real.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = True
+        self.real.update_scene(self.data, camera="real", scene_option=self.opt)
+        img = data.downsample2(self.real.render()[::-1])
+        if noise and self.look.noise > 0:
+            img = img + self.noise_rng.normal(0, self.look.noise, img.shape)
+        return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+    def camera_masks(self) -> np.ndarray:
+        """True visible masks of the active blocks in the real camera, bool (N, 64, 64) (for tests)."""
+        self.real.enable_segmentation_rendering()
+        self.real.update_scene(self.data, camera="real", scene_option=self.opt)
+        seg = self.real.render()[::-1][..., 0]
+        self.real.disable_segmentation_rendering()
+        return data.visible_masks(seg, self.model.body_geomadr[self.active])  # World.masks' rule
+
+    def close(self) -> None:
+        super().close()
+        if self.real is not None:
+            self.real.close()
+            self.real = None
+
+    # -- blocks coming and going ------------------------------------------------------------------
+    def add_block(self, b: Block) -> int:
+        """Bring one more block into the scene (a free slot of its shape); returns its index."""
+        free = [body for body in self.slots[b.shape] if body not in self.active]
+        if not free:
+            raise UserError(f"no free {b.shape} in this SawyerWorld (capacity {self.capacity}): make it larger")
+        self.active.append(free[0])
+        self.shape_of.append(b.shape)
+        self.set_block(len(self.active) - 1, b)
+        mujoco.mj_forward(self.model, self.data)
+        return len(self.active) - 1
+
+    def _contacts_of(self, i: int) -> set[int]:
+        """Geoms touching active block ``i``."""
+        g = self.model.body_geomadr[self.active[i]]
+        out = set()
+        for c in self.data.contact[:self.data.ncon]:
+            if c.geom1 == g:
+                out.add(int(c.geom2))
+            elif c.geom2 == g:
+                out.add(int(c.geom1))
+        return out
+
+    # -- motion -----------------------------------------------------------------------------
+    def hand_yaw(self) -> float:
+        R = self.tool()[1]
+        return float(np.arctan2(-R[0, 1], R[1, 1]))
+
+    def tick(self, p_star, yaw: float, grip: float) -> float:
+        """One control tick: a DLS step towards (p_star, yaw) into the servo targets, then 10 ms of
+        physics.  Returns the position error before the step."""
+        dq, err = self.ik_step(np.asarray(p_star, float), self.target_rot(yaw), max_step=0.05)
+        self.data.ctrl[self.act] = np.clip(self.arm_q() + dq, self.lo, self.hi)
+        self.data.ctrl[self.grip_act] = grip
+        mujoco.mj_step(self.model, self.data, nstep=int(round(CTRL_DT / self.model.opt.timestep)))
+        if self.recording is not None and len(self.recording) < 400 and self._t % 25 == 0:
+            self.recording.append(self.camera())
+        self._t += 1
+        return err
+
+    def move(self, p, yaw: float, grip: float, speed: float = SPEED, tol: float = 0.03, stop=None,
+             timeout: float = 8.0) -> bool:
+        """Move the tool point along a straight line to ``p`` (hand yaw and gripper interpolated
+        alongside) at ``speed``; ``stop()`` -> True ends the move early.  Returns whether ``p``
+        was reached within ``tol``."""
+        p0, y0 = self.tool()[0], self.hand_yaw()
+        p = np.asarray(p, float)
+        n = max(int(np.linalg.norm(p - p0) / speed / CTRL_DT), int(abs(yaw - y0) / 1.5 / CTRL_DT), 1)
+        g0 = float(self.data.ctrl[self.grip_act[0]])
+        for k in range(int(n + timeout / CTRL_DT)):
+            f = min((k + 1) / n, 1.0)
+            self.tick(p0 + f * (p - p0), y0 + f * (yaw - y0), g0 + f * (grip - g0))
+            if stop is not None and stop():
+                return False
+            if f >= 1.0 and np.linalg.norm(self.tool()[0] - p) < tol and np.abs(self.data.qvel[self.vadr]).max() < 0.05:
+                return True
+        return False
+
+    def joint_move(self, q, grip: float, seconds: float = 1.0) -> None:
+        """Interpolate the servo targets to joint angles ``q`` (no IK), then hold briefly."""
+        q0 = self.arm_q()
+        n = max(int(seconds / CTRL_DT), 1)
+        for k in range(n + 20):
+            f = min((k + 1) / n, 1.0)
+            self.data.ctrl[self.act] = q0 + f * (q - q0)
+            self.data.ctrl[self.grip_act] = grip
+            mujoco.mj_step(self.model, self.data, nstep=int(round(CTRL_DT / self.model.opt.timestep)))
+            if f >= 1.0 and np.abs(self.data.qvel[self.vadr]).max() < 0.05:
+                break
+
+    def wait(self, seconds: float, grip: float) -> None:
+        p, y = self.tool()[0], self.hand_yaw()
+        for _ in range(int(seconds / CTRL_DT)):
+            self.tick(p, y, grip)
+
+    def check_action(self, a: np.ndarray) -> None:
+        """Refuse, with a clear message, an action the arm cannot carry out."""
+        shape = SHAPES[int(a[A_SHAPE])]
+        if shape not in PICKABLE:
+            raise UserError(f"the arm cannot pick a {shape}: its parallel gripper holds only "
+                            f"{' and '.join(PICKABLE)} (a pyramid has no two parallel faces)")
+        for name, v in zip(("x", "y", "z"), a[A_XYZ]):
+            lo, hi = WORKSPACE[name]
+            if not lo - 0.01 <= v <= hi + 0.01:  # a block at rest sits ~1e-3 below its nominal height
+                raise UserError(f"action {name} = {v:.3f} is outside the arm's workspace [{lo}, {hi}] "
+                                f"(WORKSPACE in sawyer_sim.py)")
+
+    def pick_and_place(self, a: np.ndarray, settle_steps: int = 1000) -> dict:
+        """Fetch the block of the action's shape and colour from the supply area, carry it to the
+        action's position and yaw, release it, and let the scene settle.  Returns a record with
+        the block's index, where it was let go and where it came to rest."""
+        self.check_action(a)
+        shape = SHAPES[int(a[A_SHAPE])]
+        b = Block(shape, [SUPPLY[0], SUPPLY[1], data.FLOOR_Z + data.HALF[shape][2]], data.yaw_quat(0.0),
+                  np.clip(a[A_RGB], 0, 1))
+        i = self.add_block(b)
+        target = np.asarray(a[A_XYZ], float)
+        yaw = float(a[A_YAW]) if b.shape == "cube" else 0.0
+        if b.shape == "cube":  # a cube looks the same every quarter turn: turn the hand at most 45 degrees
+            yaw = (yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        top = max([o.pos[2] + 0.57 for j, o in enumerate(self.blocks()) if j != i] + [0.0])  # above every other block
+        carry = float(np.clip(max(top + 0.65, target[2] + 0.3, 1.0), None, 3.1))
+        pick = b.pos.copy()
+        self.joint_move(self.q_home, OPEN, 0.6)  # the same arm configuration every time
+        ok = self.move(pick + [0, 0, 0.9], 0.0, OPEN)
+        ok &= self.move(pick, 0.0, OPEN, speed=1.5)
+        self.wait(0.3, CLOSED)
+        self.move(pick + [0, 0, 0.9], 0.0, CLOSED, speed=1.5)
+        self.move([pick[0], pick[1], carry], 0.0, CLOSED)
+        self.move([target[0], target[1], carry], yaw, CLOSED)
+        touched = lambda: bool(self._contacts_of(i) - self.arm_geoms)  # the held block touches a block or the floor
+        self.move(target, yaw, CLOSED, speed=1.0, stop=touched, timeout=2.0)
+        released_at = self.blocks()[i]
+        self.wait(0.4, OPEN)
+        p = self.tool()[0]
+        self.move([p[0], p[1], max(p[2] + 0.7, carry)], yaw, OPEN, speed=1.5)
+        self.move(HOME, 0.0, OPEN)
+        self.settle(max_steps=settle_steps)
+        held = np.hypot(*(released_at.pos[:2] - b.pos[:2])) > 0.5  # it left the supply area
+        return dict(index=i, released=released_at, rest=self.blocks()[i], grasped=bool(held))

@@ -1,6 +1,6 @@
 """test_o2p2.py -- smoke tests that fail when the world or the model is wrong.
 
-    python -m pytest -q   # these tests, every module's doctests and the assignments' checkers (pytest.ini); the time is in the README
+    python -m pytest -q   # these tests, every module's doctests, experiments/ and the assignments' checkers (pytest.ini); the time is in the README
 """
 import json
 import subprocess
@@ -31,7 +31,7 @@ def bottom_z(b: Block) -> float:
 
 
 # ---------------------------------------------------------------------------------------------
-# The block world (issue: data.py)
+# The block world (data.py)
 # ---------------------------------------------------------------------------------------------
 def test_dropped_block_rests_on_floor_then_on_block():
     w = World(2)
@@ -141,20 +141,16 @@ def test_generation_resumes_and_rejects_bad_input(tmp_path):
         data.load_dataset(out)
 
 
-def test_goal_file_with_unknown_shape_is_refused(tmp_path):
-    goal = {"goals": [{"id": 0, "blocks": [{"shape": "sphere", "pos": [0, 0, 0], "quat": [1, 0, 0, 0], "rgb": [1, 0, 0]}]}]}
-    (tmp_path / "goals.json").write_text(json.dumps(goal))
-    rc, log = run("data.py", "--compare-goals", str(tmp_path), "--figure", "")
-    assert rc == 2 and "unknown shape 'sphere'" in log and "Traceback" not in log, log
-
-
-def test_our_world_renders_the_public_goals():
-    iou, mae = data.compare_goals(HERE / "goals/stacked", figure="")
-    assert iou > 0.98 and mae < 1.5
+def test_random_goal_takes_its_shapes_and_leaves_the_world_cache_whole():
+    g = data.random_goal(np.random.default_rng(3), 3, shapes=("cube", "horizontal_rectangle"))
+    assert {b.shape for b in g["blocks"]} <= {"cube", "horizontal_rectangle"} and len(g["blocks"]) == 3
+    assert set(data.WORLDS[(3, False)].capacity) == set(data.SHAPES)  # the cached world still holds every shape
+    assert data.scene_world(3) is data.WORLDS[(3, False)]  # one explicit cache, reused
+    assert data.SHAPES == ("cube", "horizontal_rectangle", "tetrahedron")  # nothing was patched
 
 
 # ---------------------------------------------------------------------------------------------
-# The model and its training (issue: perceive/physics/render/train)
+# The model and its training (perceive.py, physics.py, render.py, train.py)
 # ---------------------------------------------------------------------------------------------
 def vgg_state_dict():
     """A made-up state dict in torchvision's vgg16().features layout (first 16 entries)."""
@@ -321,7 +317,7 @@ def test_train_bad_input_is_one_clear_line(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-# Planning (issue: plan.py)
+# Planning (plan.py)
 # ---------------------------------------------------------------------------------------------
 GOALS = HERE / "goals"  # the repository's own copy of the public goal towers
 
@@ -384,6 +380,24 @@ def test_cem_narrows_on_a_quadratic():
     assert spread[-1] < 0.2 * spread[0]  # the distribution narrows
     assert np.abs(r["dist"].mean - opt).max() < 0.05  # its mean approaches the optimum
     assert r["cost"] < 0.01
+
+
+def test_action_dist_fits_each_named_column():
+    lo, hi = np.array([-1.0, -0.5, 0.0, 0.0, 0, 0, 0]), np.array([1.0, 0.0, 2.0, np.pi, 1, 1, 1])
+    e = np.zeros((4, 8))
+    e[:, plan.A_SHAPE] = [0, 0, 2, 1]  # cube, cube, pyramid, rectangle
+    e[:, plan.A_X], e[:, plan.A_Z], e[:, plan.A_YAW] = [0.1, 0.2, 0.3, 0.4], 1.5, [0.5, 0.7, 0.9, 0.0]
+    e[:, plan.A_RGB] = [0.2, 0.4, 0.6]
+    d = plan.ActionDist(lo, hi).fit(e)
+    col = lambda a: a - plan.A_X  # a column of the action -> its column in mean / std
+    assert d.mean[0, col(plan.A_X)] == pytest.approx(0.25) and d.mean[0, col(plan.A_Z)] == pytest.approx(1.5)
+    assert d.mean[0, col(plan.A_YAW)] == pytest.approx(0.7)  # yaw: the three that turn, not the rectangle's 0
+    assert d.std[0, col(plan.A_YAW)] == pytest.approx(np.std([0.5, 0.7, 0.9]))
+    np.testing.assert_allclose(d.mean[0, col(plan.A_RGB.start):], [0.2, 0.4, 0.6])
+    a = d.sample(np.random.default_rng(0), 2000)
+    turn = a[:, plan.A_SHAPE] != plan.RECT
+    assert abs(a[turn, plan.A_YAW].mean() - 0.7) < 0.02 and (a[~turn, plan.A_YAW] == 0).all()
+    assert abs(a[:, plan.A_X].mean() - 0.25) < 0.02 and ((a[:, plan.A_Z] >= 0) & (a[:, plan.A_Z] <= 2)).all()
 
 
 def test_action_cem_finds_shape_and_position():
@@ -474,23 +488,21 @@ def test_learned_method_runs_end_to_end_on_one_goal():
     goal = {**goal, "blocks": goal["blocks"][:2], "masks": goal["masks"][:2]}
     cfg = plan.PlanConfig(iters=2, samples=16)
     ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(_tiny_model()), plan.ActionRenderer())
-    steps = ep.run()
+    after = []  # the placed blocks after each step, as line 3 of the next step sees them
+    steps = ep.run(on_step=lambda s: after.append(list(ep.placed)))
     assert len(steps) == 2 and len(ep.placed) == 2 and all(len(s["samples"]) == 32 for s in steps)
-    for s in steps:  # line 14: the executed action is the sample of least cost
-        assert s["d"] == s["d_all"].min() and (s["action"] == s["samples"][s["d_all"].argmin()]).all()
-    assert [b.shape for b in ep.placed] == [data.SHAPES[int(s["action"][0])] for s in steps]  # line 15
-
-
-def test_diagnose_scores_every_step_of_the_true_build(tmp_path):
-    ckpt = tmp_path / "m.pt"
-    train.export_weights(_tiny_model(), train.TrainConfig(D=16, percept_width=4, physics_hidden=32, render_width=4), ckpt)
-    cfg = plan.PlanConfig(checkpoint=str(ckpt), goals=str(GOALS / "bridge"), limit=1, iters=1, samples=8,
-                          out=str(tmp_path / "diag"))
-    blame = plan.diagnose(cfg)
-    steps = json.loads((tmp_path / "diag/diagnose.json").read_text())["steps"]
-    assert len(steps) == 5 and [s["step"] for s in steps] == [0, 1, 2, 3, 4]  # one per goal block, bottom up
-    assert all(s["d_true"] > 0 for s in steps)  # our render of a true action is not the goal png's pixels
-    assert all(0 <= v <= 1 for v in blame.values()) and blame["perception"] + blame["physics"] <= 1
+    assert sorted(s["goal_object"] for s in steps) == [0, 1]  # line 15: each goal object is removed once
+    # line 15 in MuJoCo: the placed blocks are the executed actions' shapes and colours, in order
+    assert [b.shape for b in ep.placed] == [data.SHAPES[int(s["action"][plan.A_SHAPE])] for s in steps]
+    for b, s in zip(ep.placed, steps):
+        np.testing.assert_allclose(b.rgb, s["action"][plan.A_RGB], atol=1e-6)
+    # lines 3-12 again, by hand, for step 2's action on the block placed first: the same cost d
+    O_goal = ep.percept(ep.S_goal()[None])[0]
+    ep.world.reset(after[0])
+    S_curr = perceive.segments(ep.world.render(), ep.world.masks())
+    o = ep.percept(torch.cat([ep.observe(steps[1]["action"][None]), S_curr])[None])  # (1, 2, D)
+    d = (ep.physics_new(o)[0].double() - O_goal[steps[1]["goal_object"]].double()).norm()
+    assert float(d) == pytest.approx(steps[1]["d"], rel=1e-4)
 
 
 # -- the oracle builds a one-block goal -------------------------------------------------------------
@@ -545,16 +557,16 @@ def test_main_guard_prints_one_line(capsys):
     assert err.startswith("error: unknown method 'magic'") and "\n" not in err
 
 
-def test_cli_presets_and_modes():
+def test_cli_presets_and_moved_modes():
     cfg = plan.parse(["--paper"])
-    assert (cfg.iters, cfg.samples, cfg.elite_frac, cfg.mode) == (5, 1000, 0.1, "build")
-    cfg = plan.parse(["--tiny", "--samples", "7", "--diagnose"])
-    assert (cfg.iters, cfg.samples, cfg.mode) == (2, 7, "diagnose")
+    assert (cfg.iters, cfg.samples, cfg.elite_frac) == (5, 1000, 0.1)
+    cfg = plan.parse(["--tiny", "--samples", "7"])
+    assert (cfg.iters, cfg.samples, cfg.checkpoint) == (2, 7, "runs/tiny/ckpt.pt")
     assert plan.parse(["--random-goals", "3"]).goals == "random:3"
-    with pytest.raises(UserError, match="--mode must be one of"):
-        plan.parse(["--mode", "dance"])
+    with pytest.raises(UserError, match="python -m experiments.diagnose"):  # Table 1 etc. are experiments/ scripts now
+        plan.parse(["--tiny", "--diagnose"])
     with pytest.raises(UserError, match="unknown method 'magic'"):
-        plan.parse(["--table", "--table-methods", "ours,magic"])
+        plan.parse(["--method", "magic"])
 
 
 def test_random_goal_is_stable():
@@ -592,7 +604,7 @@ def test_cli_end_to_end_writes_results_and_the_last_line(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------------------------
-# The simulated Sawyer (issue 10: sawyer_sim.py)
+# The simulated Sawyer (sawyer_sim.py)
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def sawyer():
@@ -619,9 +631,10 @@ def test_sawyer_colour_filter_recovers_a_rendered_block(sawyer):
     w.reset([Block("cube", [0.3, -0.2, -0.1], data.yaw_quat(0.4), [0.9, 0.3, 0.2])])
     img, (true,) = w.camera(), w.camera_masks()
     segs, masks = S.segment(img, S.SegConfig(nn_masks=False), None)
-    iou = max((m & true).sum() / (m | true).sum() for m in masks)
-    assert iou > 0.85, iou
     assert len(masks) == 1  # the grey arm, floor and shadows are not blocks
+    inside, covered = (masks[0] & true).sum() / masks[0].sum(), (masks[0] & true).sum() / true.sum()
+    assert inside > 0.98, inside  # the segment is the block's pixels and no others
+    assert covered > 0.78, covered  # of the true mask, which (data.visible_masks) is one pixel wider all round
     assert np.ptp(segs[0][masks[0]], axis=0).max() == 0  # mean-colour fill: one colour inside the segment
 
 
@@ -655,5 +668,3 @@ def test_sawyer_refuses_unreachable_actions_and_unpickable_shapes(sawyer, tmp_pa
         w.check_action(np.array([2, 0.0, -0.2, 0.5, 0, 1, 0, 0]))
     with pytest.raises(UserError, match="cannot reach"):
         w.solve_ik([0.0, 4.0, 1.0], 0.0)
-    code, out = run("sawyer_sim.py", "--eval", "--goals", str(GOALS / "three-shapes"), "--limit", "1")  # it has a pyramid
-    assert code == 2 and "error:" in out and "cannot pick" in out, out

@@ -247,10 +247,13 @@ def check_3(sol, reference: bool) -> list[str]:
            f"{sorted(out) if isinstance(out, dict) else type(out).__name__}")
     for k, want in values.items():
         shape_of(out[k], want.shape, k)
-        if not close(out[k].detach(), want, 1e-5):
+        got = out[k].detach()
+        if k in ("O", "O_bar"):  # only the real objects' rows: no module reads the padded ones (zeros or not)
+            got, want = got[valid], want[valid]
+        if not close(got, want, 1e-5):
             hint = {"I1_hat": " (I1_hat = f_render(O_bar))", "O_bar": " (O_bar = f_physics(O) with valid)",
                     "I0_hat": " (I0_hat = f_render(O) with valid)"}.get(k, "")
-            raise Fail(f"{k} has the wrong values{hint}: {worst(out[k].detach(), want)}")
+            raise Fail(f"{k} has the wrong values{hint}: {worst(got, want)}")
     l_p, l_q = L(out["I0_hat"], I0), L(out["I1_hat"], I1)
     expect(l_p.requires_grad or l_q.requires_grad, "nothing has a graph: do not run the forward under torch.no_grad")
     (l_p + l_q).backward()

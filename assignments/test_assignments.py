@@ -10,8 +10,26 @@ from assignments import check, ex6_ablation
 STUBS = [1, 2, 3, 4, 5]
 
 
+def _functions(n):
+    return [x for x in ast.walk(ast.parse((check.HERE / check.CHECKS[n][1]).read_text())) if isinstance(x, ast.FunctionDef)]
+
+
+def _raises_not_implemented(f) -> bool:
+    return any(isinstance(s, ast.Raise) and "NotImplementedError" in ast.unparse(s) for s in f.body)
+
+
+def skip_if_solved(n):
+    """A student who solves exercise n in place keeps the suite green: the stub tests skip (the
+    checker still proves the reference, test_checker_passes_on_the_reference)."""
+    solved = [f.name for f in _functions(n) if not _raises_not_implemented(f)]
+    if solved:
+        pytest.skip(f"{check.CHECKS[n][1]}: {', '.join(solved)} no longer raise NotImplementedError "
+                    f"(solved in place; `python -m assignments.check {n}` checks it)")
+
+
 @pytest.mark.parametrize("n", STUBS)
 def test_checker_fails_on_the_stub(n):
+    skip_if_solved(n)
     ok, msg, _ = check.run(n)
     assert not ok, f"checker {n} passed the unmodified stub"
     assert "not written yet" in msg and "NotImplementedError" in msg, msg  # fails for the right reason
@@ -26,8 +44,8 @@ def test_checker_passes_on_the_reference(n):
 @pytest.mark.parametrize("n", STUBS)
 def test_stub_holds_no_solution(n):
     """Every function of a stub is a docstring, comments, an optional shape unpack and the raise."""
-    tree = ast.parse((check.HERE / check.CHECKS[n][1]).read_text())
-    for f in [x for x in ast.walk(tree) if isinstance(x, ast.FunctionDef)]:
+    skip_if_solved(n)
+    for f in _functions(n):
         body = [s for s in f.body if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant))]
         shape = lambda s: isinstance(s, ast.Assign) and isinstance(s.value, ast.Attribute) and s.value.attr == "shape"
         assert body and all(shape(s) for s in body[:-1]), f"{f.name} in stub {n} has code beyond the raise"
