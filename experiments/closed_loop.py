@@ -1,0 +1,131 @@
+"""experiments/closed_loop.py -- why a closed-loop build failed: the first step that went wrong.
+
+    python -m experiments.closed_loop runs/plan/ours          # shares over every build of a plan.py run
+
+Algorithm 1 (Sec. 2.5) builds a goal one block at a time; each step's record names the goal object
+it was aimed at, g_t (line 14's g_m*).  A teacher-forced diagnosis (experiments/diagnose.py) only
+sees states of a bottom-up rebuild.  This one reads finished builds, so it sees the states the
+planner made itself.  For a failed build, the first step t (in execution order) that is wrong gets
+one label:
+
+    order      g_t rests on a goal block that no earlier step aimed at (placed before its support)
+    shape      the block placed at step t is not g_t's shape
+    placement  the right shape, but block_error(built_t, goal_{g_t}) >= threshold, mostly position
+    colour     the same, mostly colour (the rgb term of block_error is the larger)
+
+"Rests on": goal block k's bottom is within ``tol`` of goal block j's top, and their axis-aligned
+footprints (half sizes from data.HALF, yaw ignored) overlap.  The built blocks are read in their
+final state, so a block knocked off later is charged to the step that placed it.  A failed build
+whose steps all pass these checks is labelled ``other`` (the final greedy matching disagrees).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+import data
+from data import HALF, Block
+
+LABELS = ("order", "shape", "placement", "colour", "other")
+
+
+def supports(blocks: list[Block], tol: float = 0.15) -> list[set[int]]:
+    """below[k] = the goal blocks that block k rests on.
+
+    >>> base, top = Block("cube", [0, 0, -0.1]), Block("cube", [0.2, 0, 0.7])
+    >>> supports([top, base, Block("cube", [1.5, 0, -0.1])])
+    [{1}, set(), set()]
+    """
+    below = []
+    for k, a in enumerate(blocks):
+        bottom = a.pos[2] - HALF[a.shape][2]
+        below.append({j for j, b in enumerate(blocks) if j != k and abs(bottom - (b.pos[2] + HALF[b.shape][2])) < tol
+                      and abs(a.pos[0] - b.pos[0]) < HALF[a.shape][0] + HALF[b.shape][0] - 0.05
+                      and abs(a.pos[1] - b.pos[1]) < HALF[a.shape][1] + HALF[b.shape][1] - 0.05})
+    return below
+
+
+def out_of_order(goal: list[Block], aimed: list[int]) -> list[bool]:
+    """For each step t: does g_t rest on a goal block that no earlier step aimed at?
+
+    >>> goal = [Block("cube", [0, 0, -0.1]), Block("cube", [0, 0, 0.7])]
+    >>> out_of_order(goal, [1, 0]), out_of_order(goal, [0, 1])
+    ([True, False], [False, False])
+    """
+    below = supports(goal)
+    return [bool(below[g] - set(aimed[:t])) for t, g in enumerate(aimed)]
+
+
+def classify_build(r: dict, threshold: float = 0.2) -> dict:
+    """A build record (plan.py's SET/ID.json) -> dict(label, step); label None for a success.
+
+    A hand-made build that placed the upper block first:
+    >>> goal = [Block("cube", [0, 0, -0.1], rgb=[1, 0, 0]), Block("cube", [0, 0, 0.7], rgb=[0, 0, 1])]
+    >>> built = [Block("cube", [0, 0, -0.1], rgb=[0, 0, 1]), Block("cube", [0, 0, 0.7], rgb=[1, 0, 0])]
+    >>> r = dict(success=False, goal=[b.to_json() for b in goal], built=[b.to_json() for b in built],
+    ...          actions=[dict(goal_object=1), dict(goal_object=0)])
+    >>> classify_build(r)
+    {'label': 'order', 'step': 0}
+    """
+    if r["success"]:
+        return dict(label=None, step=None)
+    goal = [Block(**b) for b in r["goal"]]
+    built = [Block(**b) for b in r["built"]]
+    aimed = [int(a["goal_object"]) for a in r["actions"]]
+    order = out_of_order(goal, aimed)
+    for t, g in enumerate(aimed):
+        if order[t]:
+            return dict(label="order", step=t)
+        if t >= len(built):
+            break
+        a, b = built[t], goal[g]
+        if a.shape != b.shape:
+            return dict(label="shape", step=t)
+        e_pos, e_rgb = float(np.mean((a.pos - b.pos) ** 2)), float(np.mean((a.rgb - b.rgb) ** 2))
+        if e_pos + e_rgb >= threshold:
+            return dict(label="placement" if e_pos >= e_rgb else "colour", step=t)
+    return dict(label="other", step=None)
+
+
+def shares(records: list[dict], threshold: float = 0.2) -> dict:
+    """Counts of first-error labels over failed builds, and how many builds hold any out-of-order step."""
+    labels = Counter(classify_build(r, threshold)["label"] for r in records)
+    any_order = sum(any(out_of_order([Block(**b) for b in r["goal"]], [int(a["goal_object"]) for a in r["actions"]]))
+                    for r in records)
+    failed = len(records) - labels.pop(None, 0)
+    return dict(builds=len(records), failed=failed, first_error={k: labels.get(k, 0) for k in LABELS},
+                builds_with_order_error=any_order,
+                built_with_order_error=sum(r["success"] and any(out_of_order(
+                    [Block(**b) for b in r["goal"]], [int(a["goal_object"]) for a in r["actions"]])) for r in records))
+
+
+def load_records(folder) -> list[dict]:
+    """Every SET/ID.json build record under a plan.py output folder."""
+    paths = sorted(p for p in Path(folder).glob("*/*.json"))
+    if not paths:
+        raise data.UserError(f"no build records (SET/ID.json) under {folder}: run `python plan.py --out {folder}` first")
+    return [json.loads(p.read_text()) for p in paths]
+
+
+def line(s: dict) -> str:
+    fe = s["first_error"]
+    n = max(s["failed"], 1)
+    return (f"closed-loop builds {s['builds']}  failed {s['failed']}  first error: "
+            + "  ".join(f"{k} {fe[k]} ({100 * fe[k] / n:.0f}%)" for k in LABELS)
+            + f"  |  builds with an out-of-order step {s['builds_with_order_error']}/{s['builds']}")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0].startswith("-"):
+        raise data.UserError("usage: python -m experiments.closed_loop RUN_DIR [RUN_DIR ...] (plan.py --out folders)")
+    for folder in argv:
+        print(f"{folder}: " + line(shares(load_records(folder))))
+
+
+if __name__ == "__main__":
+    data.main_guard(main)

@@ -1,0 +1,96 @@
+"""experiments/validate.py -- choose a trained model by what it builds, on goals Table 1 does not use.
+
+    python -m experiments.validate results/o2p2_medium.pt runs/default/snapshots/*.pt
+
+The validation goals are goals 10-29 of the pyramid, stacked and three-shapes sets (60 goals);
+Table 1 uses goals 0-9 of those sets and all of bridge, double-bridge and spike, so choosing a model
+here leaves Table 1 for the final report.  Each checkpoint builds them with Ours (Algorithm 1,
+Sec. 2.5) at plan.py's default search (CEM 3 x 300), and one line is printed per checkpoint:
+
+    validation CKPT  built n/60  pyramid a/20  stacked b/20  three-shapes c/20  order-error builds k/60  s/action t
+
+``order-error builds`` counts builds with a step aimed at a goal block whose support no earlier step
+aimed at (experiments/closed_loop.py).  The lines are also appended to OUT/validation.jsonl.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import data
+import plan
+from experiments import closed_loop
+
+SETS = ("pyramid", "stacked", "three-shapes")
+
+
+@dataclass
+class ValidateConfig:
+    """Build the validation goals with each checkpoint."""
+    goals: str = "goals"
+    "folder holding the pyramid, stacked and three-shapes sets"
+    first: int = 10
+    "first validation goal of each set (Table 1 uses 0-9)"
+    limit: int = 20
+    "validation goals per set"
+    out: str = "runs/validate"
+    "output folder: one plan.py run per checkpoint, and validation.jsonl"
+    iters: int = 3
+    "CEM iterations per action (plan.py's default)"
+    samples: int = 300
+    "samples per CEM iteration (plan.py's default)"
+    threads: int = 1
+    "torch CPU threads"
+    seed: int = 0
+    "goal j is planned with numpy Generator([seed, j])"
+
+
+def validation_goals(cfg: ValidateConfig) -> Path:
+    """A folder of links to the three sets (plan.py builds every set under a folder)."""
+    folder = Path(cfg.out) / "goals"
+    folder.mkdir(parents=True, exist_ok=True)
+    for s in SETS:
+        src = Path(cfg.goals).resolve() / s
+        if not (src / "goals.json").exists():
+            raise data.UserError(f"{src} is not a goal set (no goals.json): pass --goals FOLDER holding {', '.join(SETS)}")
+        link = folder / s
+        if not link.exists():
+            link.symlink_to(src, target_is_directory=True)
+    return folder
+
+
+def validate(cfg: ValidateConfig, checkpoint: str) -> dict:
+    name = Path(checkpoint).stem
+    out = Path(cfg.out) / name
+    pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
+                   first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
+                   threads=cfg.threads, seed=cfg.seed)
+    summary = plan.run(pcfg, quiet=True)
+    s = closed_loop.shares(closed_loop.load_records(out))
+    res = dict(checkpoint=checkpoint, built=summary["n_success"], n=summary["n"],
+               per_set={k: sum(v) for k, v in summary["per_set"].items()},
+               order_error_builds=s["builds_with_order_error"], first_error=s["first_error"],
+               seconds_per_action=summary["seconds_per_action"], cem=summary["cem"])
+    print(f"validation {checkpoint}  built {res['built']}/{res['n']}  "
+          + "  ".join(f"{k} {res['per_set'].get(k, 0)}/{cfg.limit}" for k in SETS)
+          + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}",
+          flush=True)
+    with open(Path(cfg.out) / "validation.jsonl", "a") as f:
+        f.write(json.dumps(res) + "\n")
+    return res
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    ckpts = [a for a in argv if not a.startswith("-") and a.endswith(".pt")]
+    cfg = data.cli(ValidateConfig, {}, [a for a in argv if a not in ckpts], description=__doc__.split("\n")[0])
+    if not ckpts:
+        raise data.UserError("name one or more checkpoints (.pt), e.g. results/o2p2_medium.pt")
+    for c in ckpts:
+        validate(cfg, c)
+
+
+if __name__ == "__main__":
+    data.main_guard(main)
