@@ -37,7 +37,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import data
+import data  # sets MUJOCO_GL before mujoco is imported
+import mujoco  # noqa: E402
 import train
 from data import SHAPES, Block, UserError, World, scene_world
 from perceive import images, segments as to_segments  # the model's input forms
@@ -62,6 +63,8 @@ class PlanConfig:
     "ours | nophysics | oracle-pixels | oracle-objects"
     limit: int = 0
     "build at most this many goals per set (0 = all)"
+    first: int = 0
+    "skip the first this many goals of each set (the validation goals: --first 10 --limit 20)"
     out: str = ""
     "output folder (default runs/plan/METHOD): SET/ID.json, SET.png, summary.json"
     iters: int = 3
@@ -76,16 +79,12 @@ class PlanConfig:
     "samples per CEM iteration for the oracle methods (each is a MuJoCo rollout)"
     goal_source: str = "files"
     "files: goal segments from the set's png and masks.npz; render: our render of the goal's json state"
-    x_max: float = 1.75
-    "action x in [-x_max, x_max] (goal blocks lie within +-1.62, but for 3 fallen ones)"
-    y_min: float = -0.5
-    "action y (depth) lower bound (training data: U[-0.5, 0])"
-    y_max: float = 0.0
-    "action y upper bound"
-    z_min: float = -0.1
-    "lowest release height of a block's centre (a block on the floor sits at -0.1)"
-    z_max: float = 3.0
-    "highest release height (the tallest goal block sits at 2.3)"
+    search: str = "cem"
+    "lines 4-5: cem (the paper's one CEM) | per-goal (one CEM per goal object left, on its distance alone) | restarts (--restarts CEMs); all share one budget"
+    restarts: int = 2
+    "independent CEMs of --search restarts (each gets 1/restarts of the samples of every round)"
+    action_range: str = "goals"
+    "the box actions are drawn from: goals (where goal blocks lie, GOAL_RANGE) | train (the training data's held block, TRAIN_RANGE)"
     shape_floor: float = 0.02
     "CEM: no shape's probability drops below this"
     settle_steps: int = 1000
@@ -139,7 +138,8 @@ PRESETS = {
 #
 # Sec. 2.5: "we used CEM starting from a uniform distribution with five iterations, 1000 samples per
 # iteration, and used the top 10% of samples to fit the subsequent iteration's sampling distribution"
-# (--paper).  Here lines 4-5 are `cem`, and line 14 takes the best action of all its iterations
+# (--paper).  Here lines 4-5 are `search_actions` (--search cem, the paper's, by default; per-goal
+# and restarts share the same budget), and line 14 takes the best action of every sample drawn
 # (the paper does not say which round's samples line 14 sees; README, Differences from the paper).
 def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, search, on_step=None, *,
                embed=None, extra_cost=None) -> list[dict]:
@@ -153,7 +153,9 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
     segment_placed  () -> S_curr (n, ...): line 3
     execute         action (8,) -> None: line 15, in MuJoCo
     search          cost_fn -> anything: draws actions and calls ``cost_fn(actions (M, 8)) -> d (M,)``
-                    (lines 4-5; CEM calls it once per iteration)
+                    (lines 4-5; CEM calls it once per iteration); ``cost_fn(actions, r)`` returns the
+                    distance to the r-th of the ``cost_fn.R`` goal objects left alone (the per-goal
+                    search); either way every draw is recorded for line 14
     on_step         optional callback with each step's record
 
     Two optional hooks, for variants of the paper's algorithm (None, the default, is the paper's):
@@ -177,16 +179,22 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
         O_left = O_goal[remaining]  # (R, D)
         scored = []  # every (a_m, d_m, g_m) of this step
 
-        def cost_fn(a):  # 4: for m = 1..M, all M at once; a (M, 8) drawn by `search` (5)
+        def cost_fn(a, r=None):  # 4: for m = 1..M, all M at once; a (M, 8) drawn by `search` (5)
             o_m, o_bar, d_m, g_m = score_actions(a, observe, percept, physics_new, O_curr, O_left, embed)  # 6-12
             goal_index = np.asarray(remaining)[g_m.numpy()]  # (M,) rows of the original O_goal
             d = d_m.numpy()
             if extra_cost is not None:
                 d = d + np.asarray(torch.as_tensor(extra_cost(a, o_m, o_bar, goal_index)).double())
             scored.append((np.asarray(a), d, goal_index))
-            return d
+            if r is None:
+                return d
+            d_r = (o_bar.double() - O_left[r].double()).norm(dim=1).numpy()  # ||o_r^goal - o_bar||_2, goal r alone
+            if extra_cost is not None:
+                d_r = d_r + np.asarray(torch.as_tensor(extra_cost(a, o_m, o_bar, np.full(len(a), remaining[r]))).double())
+            return d_r
 
-        search(cost_fn)  # 4-5 (13): sample and score M actions, CEM-refitted `iters` times
+        cost_fn.R = len(remaining)  # a search may also score against goal object r < R alone: cost_fn(a, r)
+        search(cost_fn)  # 4-5 (13): sample and score M actions (search_actions: CEM, one per goal object, restarts)
         a_all, d_all, g_all = (np.concatenate([s[i] for s in scored]) for i in range(3))  # (M * iters, ...)
         m_star = int(np.argmin(d_all))  # 14: m* = argmin_m d_m
         k = int(g_all[m_star])  #     g_m*, as an index into the original O_goal
@@ -239,13 +247,28 @@ def action_block(a: np.ndarray) -> Block:
     return Block(SHAPES[int(a[A_SHAPE])], a[A_X:A_Z + 1], data.yaw_quat(float(a[A_YAW])), np.clip(a[A_RGB], 0, 1))
 
 
+# The box of (x, y, z) a block is dropped from, as (low, high).  TRAIN_RANGE is where the training
+# data holds its block (x ~ U[-1.75, 1.75], y ~ U[-0.5, 0], z ~ U[0, 3]; z down to a block on the
+# floor).  GOAL_RANGE is where goal blocks lie, from the Table 1 sets and goals/sawyer, with a margin
+# of about 0.1: x -2.30..2.13 (spike), y -0.93..0.24 (spike, stacked; two fallen stacked blocks at
+# y 1.11 and 1.82 are left out), z up to 2.30; the release height keeps the training data's 3.0
+# (test_o2p2.py checks that every goal block but those two lies inside it).  The model never saw a
+# held block outside TRAIN_RANGE, so GOAL_RANGE asks it to generalise (README, Differences).
+TRAIN_RANGE = ((-1.75, -0.5, -0.1), (1.75, 0.0, 3.0))
+GOAL_RANGE = ((-2.4, -1.05, -0.1), (2.4, 0.35, 3.0))
+RANGES = {"goals": GOAL_RANGE, "train": TRAIN_RANGE}
+
+
 def action_ranges(cfg: PlanConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of the continuous part (x, y, z, yaw, r, g, b)."""
-    lo = np.array([-cfg.x_max, cfg.y_min, cfg.z_min, 0.0, 0.0, 0.0, 0.0])
-    hi = np.array([cfg.x_max, cfg.y_max, cfg.z_max, np.pi, 1.0, 1.0, 1.0])
-    if not (lo < hi).all():
-        raise UserError(f"empty action range: low {lo.tolist()} high {hi.tolist()}")
-    return lo, hi
+    """Bounds of the continuous part (x, y, z, yaw, r, g, b), from --action-range.
+
+    >>> lo, hi = action_ranges(PlanConfig(action_range="train")); lo[:3].tolist(), hi[:3].tolist()
+    ([-1.75, -0.5, -0.1], [1.75, 0.0, 3.0])
+    """
+    if cfg.action_range not in RANGES:
+        raise UserError(f"unknown --action-range {cfg.action_range!r}: use one of {', '.join(RANGES)}")
+    (x0, y0, z0), (x1, y1, z1) = RANGES[cfg.action_range]
+    return np.array([x0, y0, z0, 0.0, 0.0, 0.0, 0.0]), np.array([x1, y1, z1, np.pi, 1.0, 1.0, 1.0])
 
 
 class BoxGaussian:
@@ -342,6 +365,49 @@ def cem(cost_fn, dist, rng: np.random.Generator, iters: int = 5, samples: int = 
     return dict(x=best_x, cost=best_c, dist=dist, history=history)
 
 
+SEARCHES = ("cem", "per-goal", "restarts")
+
+
+def search_actions(kind: str, cost_fn, R: int, dist, rng: np.random.Generator, iters: int = 5, samples: int = 1000,
+                   elite_frac: float = 0.1, restarts: int = 2) -> list[dict]:
+    """Lines 4-5 by one of SEARCHES, all on one budget of ``iters`` rounds of ``samples`` draws:
+
+    cem        one CEM on d_m (Sec. 2.5)
+    per-goal   R CEMs (R goal objects left); CEM r minimises the distance to goal object r alone,
+               ``cost_fn(x, r)``, and draws samples / R a round
+    restarts   ``restarts`` independent CEMs on d_m, each drawing samples / restarts a round
+
+    ``cost_fn(x)`` -> d_m (M,); ``cost_fn(x, r)`` -> the distance to the r-th goal object left.  Every
+    draw goes through ``cost_fn``, so line 14 still takes the best d_m of them all.  Returns the
+    result of each CEM (``cem``'s dicts).
+
+    Two goal objects at 0.2 and 0.8 on a line; one CEM per goal object finds each:
+    >>> goals = np.array([0.2, 0.8])
+    >>> cost = lambda x, r=None: np.abs(x - goals).min(1) if r is None else np.abs(x[:, 0] - goals[r])
+    >>> rs = search_actions("per-goal", cost, 2, BoxGaussian([0], [1]), np.random.default_rng(0), 4, 100)
+    >>> [round(float(r["x"][0]), 1) for r in rs]
+    [0.2, 0.8]
+    """
+    if kind == "cem":
+        return [cem(cost_fn, dist, rng, iters, samples, elite_frac)]
+    if kind not in SEARCHES:
+        raise UserError(f"unknown --search {kind!r}: use one of {', '.join(SEARCHES)}")
+    n = R if kind == "per-goal" else restarts
+    check_split(kind, samples, n)
+    split = [samples // n + (i < samples % n) for i in range(n)]  # the round's samples, shared out
+    if kind == "per-goal":
+        return [cem(lambda x, r=r: cost_fn(x, r), dist, rng, iters, m, elite_frac) for r, m in enumerate(split)]
+    return [cem(cost_fn, dist, rng, iters, m, elite_frac) for m in split]
+
+
+def check_split(kind: str, samples: int, n: int) -> None:
+    """A search that shares a round's samples over n CEMs needs at least 2 for each."""
+    if n < 1 or samples < 2 * n:
+        what = "goal objects left" if kind == "per-goal" else "restarts"
+        raise UserError(f"--search {kind} shares {samples} samples a round over {n} {what}, but each CEM needs "
+                        f"at least 2: raise the samples to {2 * max(n, 1)} or more, or use --search cem")
+
+
 # ----------------------------------------------------------------------------------------------
 # Line 6: observe sampled actions as segments
 # ----------------------------------------------------------------------------------------------
@@ -355,10 +421,18 @@ class ActionRenderer:
     segmentation render.  The block is pasted over one cached render of the empty scene, and only
     the part of the 64-pixel image it reaches is downsampled.  The result equals
     ``data.render_segment`` bit for bit (test_o2p2.py checks it); blocks darker than ``DARK`` (max
-    rgb), whose pixels could read 0, go through ``data.render_segment`` itself.  What a sample
-    costs: README (Speed)."""
+    rgb), whose pixels could read 0, go through ``data.render_segment`` itself.
+
+    A batch (``__call__``, ``segments``) does the same arithmetic for all its samples at once: each
+    sample only moves its block's body (``mj_kinematics``, no reset) and renders into one buffer;
+    then every block whose 64-pixel rows and columns fit in a window of ``WIN`` is pasted over
+    the floor, downsampled and masked in that window, all windows in one numpy pass (the same
+    float32 operations as ``data.downsample2``, so still bit for bit).  Blocks that do not fit, and
+    dark ones, take ``segment``.  What a sample costs: results/NOTES.md (Planning speed)."""
 
     DARK = 0.05
+    WIN = (12, 20, 32)  # the windows (64-pixel rows and columns) a batch downsamples a block in, smallest that fits
+    CHUNK = 200  # samples rendered into the buffer at a time (200 x 128 x 128 x 3 bytes)
 
     def __init__(self):
         self.world = World({s: 1 for s in SHAPES}, shadows=False)  # capacity 1 per shape, reused
@@ -369,6 +443,9 @@ class ActionRenderer:
         self.full = self.bg.copy()  # work buffer; every sample restores what it changed
         m.geom_group[m.geom("floor").id] = 2
         w.opt.geomgroup[2] = 0  # the floor is not drawn from now on (it still exists)
+        self.cam = mujoco.MjvCamera()  # the training camera, as World.render's camera="cam" makes it
+        self.cam.type, self.cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, m.camera("cam").id
+        self.buf = np.zeros((self.CHUNK, data.RENDER, data.RENDER, 3), np.uint8)  # the batch's renders
 
     def segment(self, block: Block) -> tuple[np.ndarray, np.ndarray]:
         """(segment uint8 (64, 64, 3), mask bool (64, 64)) of one block held at its pose."""
@@ -393,11 +470,90 @@ class ActionRenderer:
         mask[j0:j1 + 1, k0:k1 + 1] = msk
         return seg, mask
 
+    def segments(self, blocks: list[Block]) -> tuple[np.ndarray, np.ndarray]:
+        """``segment`` for many blocks: (segments uint8 (M, 64, 64, 3), masks bool (M, 64, 64))."""
+        M = len(blocks)
+        seg, mask = np.zeros((M, data.IMG, data.IMG, 3), np.uint8), np.zeros((M, data.IMG, data.IMG), bool)
+        for c0 in range(0, M, self.CHUNK):
+            chunk = blocks[c0:c0 + self.CHUNK]
+            dark = [b.rgb.max() < self.DARK for b in chunk]
+            slow, fast = [k for k, x in enumerate(dark) if x], np.array([k for k, x in enumerate(dark) if not x], int)
+            rgb = self._render_many([chunk[k] for k in fast])  # (F, 128, 128, 3), +z up
+            rows = self.buf[:len(fast)].reshape(len(fast), data.RENDER, -1).any(2)[:, ::-1]  # (F, 128) rows that hold the block
+            cols = rgb.any(1).any(-1)  # (F, 128)
+            seen = rows.any(1)
+            a0, a1 = rows.argmax(1), data.RENDER - rows[:, ::-1].argmax(1)  # first and past-last row at 128
+            b0, b1 = cols.argmax(1), data.RENDER - cols[:, ::-1].argmax(1)
+            j0, j1 = np.maximum((a0 - 1) // 2, 0), np.minimum(a1 // 2, data.IMG - 1)  # 64-pixel rows it reaches
+            k0, k1 = np.maximum((b0 - 1) // 2, 0), np.minimum(b1 // 2, data.IMG - 1)
+            size = np.maximum(j1 - j0, k1 - k0) + 1
+            left = seen.copy()
+            for S in self.WIN:  # the smallest window each block fits
+                f = np.flatnonzero(left & (size <= S))
+                left[f] = False
+                if not len(f):
+                    continue
+                s0, t0 = np.minimum(j0[f], data.IMG - S), np.minimum(k0[f], data.IMG - S)  # window corners   (F',)
+                img, msk = self._window(rgb, f, s0, t0, S)  # (F', S, S, 3), (F', S, S)
+                for i, k in enumerate(fast[f]):
+                    seg[c0 + k, s0[i]:s0[i] + S, t0[i]:t0[i] + S] = img[i]
+                    mask[c0 + k, s0[i]:s0[i] + S, t0[i]:t0[i] + S] = msk[i]
+            slow += [int(k) for k in fast[left]]  # too big for the largest window
+            for k in slow:
+                seg[c0 + k], mask[c0 + k] = self.segment(chunk[k])
+        return seg, mask
+
+    def _render_many(self, blocks: list[Block]) -> np.ndarray:
+        """Each block alone at its pose over a black sky: uint8 (F, 128, 128, 3), rows as World._render128."""
+        w, m, d = self.world, self.world.model, self.world.data
+        w.reset([])  # every body parked (``segment`` may have left one in view)
+        r = w.renderer
+        for i, b in enumerate(blocks):
+            body = w.slots[b.shape][0]
+            qa = m.jnt_qposadr[m.body_jntadr[body]]
+            parked = d.qpos[qa:qa + 7].copy()
+            d.qpos[qa:qa + 3] = b.pos  # as World.set_block
+            d.qpos[qa + 3:qa + 7] = b.quat / np.linalg.norm(b.quat)
+            m.mat_rgba[m.geom_matid[m.body_geomadr[body]]] = [*b.rgb, 1.0]
+            mujoco.mj_kinematics(m, d)  # the poses are all a render reads
+            r.update_scene(d, camera=self.cam, scene_option=w.opt)
+            r.render(out=self.buf[i])
+            d.qpos[qa:qa + 7] = parked
+        return self.buf[:len(blocks), ::-1]  # the camera's up is world -z (World._render128)
+
+    def _window(self, rgb, f, s0, t0, S) -> tuple[np.ndarray, np.ndarray]:
+        """Blocks ``f`` of ``rgb`` over the floor, downsampled and masked in the windows of 64-pixel rows
+        s0..s0+S-1 and columns t0..t0+S-1: the 2S+2 rows and columns of the 128 image each needs (zero
+        beyond the image, as ``data.downsample2`` pads), then the [1 3 3 1] / 8 kernel, rows first.
+        rgb uint8 (F, 128, 128, 3); f, s0, t0 (F',) -> (segments uint8 (F', S, S, 3), masks bool (F', S, S))."""
+        n, L = data.RENDER, 2 * S + 2
+        crop = np.zeros((len(f), L, L, 3), np.uint8)
+        back = np.zeros((len(f), L, L, 3), np.float32)
+        for i, k in enumerate(f):  # rows 2 s0 - 1 .. 2 s0 + 2S of the 128 image, clipped to it
+            r0, c0 = 2 * s0[i] - 1, 2 * t0[i] - 1
+            ra, rb, ca, cb = max(r0, 0), min(r0 + L, n), max(c0, 0), min(c0 + L, n)
+            crop[i, ra - r0:rb - r0, ca - c0:cb - c0] = rgb[k, ra:rb, ca:cb]
+            back[i, ra - r0:rb - r0, ca - c0:cb - c0] = self.bg[ra:rb, ca:cb]
+        m = (crop[..., 0] | crop[..., 1] | crop[..., 2]) > 0  # (F', L, L) the block's pixels
+        full = np.where(m[..., None], crop.astype(np.float32), back)  # as segment's work buffer (0 beyond the image)
+        img = self._down(self._down(full, s0, 1), t0, 2)
+        msk = self._down(self._down(m.astype(np.float32), s0, 1), t0, 2) > 0
+        return np.clip(np.round(img), 0, 255).astype(np.uint8) * msk[..., None], msk
+
+    @staticmethod
+    def _down(p: np.ndarray, s0: np.ndarray, axis: int) -> np.ndarray:
+        """data._window_rows along ``axis`` for windows of 2S+2 inputs starting at 64-pixel s0 (F,)."""
+        p = np.moveaxis(p, axis, 1)  # (F, 2S+2, ...)
+        out = p[:, 0:-2:2] * 1 + p[:, 1:-1:2] * 3 + p[:, 2::2] * 3 + p[:, 3::2] * 1  # (F, S, ...)
+        j = s0[:, None] + np.arange(out.shape[1])  # (F, S) the 64-pixel index of each output
+        w = np.where((j == 0) | (j == data.IMG - 1), np.float32(7.0), np.float32(8.0)).astype(np.float32)
+        return np.moveaxis(out / w.reshape(w.shape + (1,) * (out.ndim - 2)), 1, axis)
+
     def __call__(self, actions: np.ndarray) -> torch.Tensor:
         """actions (M, 8) -> segments s_m as the model's input, float (M, 3, 64, 64)."""
         with TIMERS("render", len(actions)):
-            out = [self.segment(action_block(a)) for a in actions]
-            return to_segments(np.stack([o[0] for o in out]), np.stack([o[1] for o in out])[:, None])[:, 0]
+            seg, mask = self.segments([action_block(a) for a in actions])
+            return to_segments(seg, mask[:, None])[:, 0]
 
     def close(self):
         self.world.close()
@@ -493,8 +649,9 @@ class Episode:
 
     def search(self, cost_fn):
         iters, samples = (self.cfg.oracle_iters, self.cfg.oracle_samples) if self.oracle else (self.cfg.iters, self.cfg.samples)
-        return cem(cost_fn, ActionDist(self.lo, self.hi, floor=self.cfg.shape_floor), self.rng, iters, samples,
-                   self.cfg.elite_frac)
+        return search_actions(self.cfg.search, cost_fn, getattr(cost_fn, "R", 1),
+                              ActionDist(self.lo, self.hi, floor=self.cfg.shape_floor), self.rng, iters, samples,
+                              self.cfg.elite_frac, self.cfg.restarts)
 
     def run(self, on_step=None, **hooks) -> list[dict]:
         return algorithm1(self.S_goal(), self.percept, self.physics_new, self.observe, self.segment_placed,
@@ -593,6 +750,10 @@ def check_config(cfg: PlanConfig) -> None:
         raise UserError(f"--goals random:K needs a number of goals K, got {cfg.goals!r}")
     if cfg.limit < 0:
         raise UserError(f"--limit must be 0 (all goals) or a positive number, got {cfg.limit}")
+    if cfg.search not in SEARCHES:
+        raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(SEARCHES)}")
+    if cfg.search == "restarts":
+        check_split("restarts", cfg.oracle_samples if cfg.method in ORACLES else cfg.samples, cfg.restarts)
     for name in ("iters", "oracle_iters"):
         if getattr(cfg, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")
@@ -635,7 +796,7 @@ def build_set(set_dir: Path, goals: list[dict], method: str, cfg: PlanConfig, le
     """Build the goals of one set; writes out/SET/ID.json and out/SET.png.  Returns the results."""
     results, pics = [], []
     for j, goal in enumerate(goals):
-        ep = Episode(method, goal, cfg, np.random.default_rng([cfg.seed, j]), learned, renderer)
+        ep = Episode(method, goal, cfg, np.random.default_rng([cfg.seed, cfg.first + j]), learned, renderer)
         t0 = time.perf_counter()
 
         def tick(step):
@@ -676,7 +837,10 @@ def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary
     if method not in ORACLES:
         learned = Learned(train.load_model(cfg.checkpoint, cfg.device), method == "ours", cfg.device, cfg.batch)
         renderer = ActionRenderer()
-    goals = {s: data.load_goals(s)[: cfg.limit or None] for s in sets}
+    goals = {s: data.load_goals(s)[cfg.first: cfg.first + cfg.limit if cfg.limit else None] for s in sets}
+    if cfg.search == "per-goal":  # the first step shares its samples over every goal object
+        check_split("per-goal", cfg.oracle_samples if method in ORACLES else cfg.samples,
+                    max((len(g["blocks"]) for gs in goals.values() for g in gs), default=1))
     prog = data.Progress(sum(len(g["blocks"]) for gs in goals.values() for g in gs), unit="actions", every=5.0, name="plan")
     TIMERS.clear()
     results, done = [], 0
@@ -691,13 +855,15 @@ def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary
     iters, samples = (cfg.oracle_iters, cfg.oracle_samples) if method in ORACLES else (cfg.iters, cfg.samples)
     curve = accuracy_curve(results)
     summary = dict(method=method, goals=str(cfg.goals), accuracy=n_ok / max(n, 1), n_success=n_ok, n=n,
-                   seconds_per_action=sec, cem=dict(iters=iters, samples=samples, elite_frac=cfg.elite_frac),
+                   seconds_per_action=sec, search=cfg.search,
+                   cem=dict(iters=iters, samples=samples, elite_frac=cfg.elite_frac),
                    time_share={k: round(v, 3) for k, v in TIMERS.items()}, accuracy_vs_threshold=curve,
                    per_set={s.name: [r["success"] for r in results if r["set"] == s.name] for s in sets},
                    config=asdict(cfg))
     data.write_json(out / summary_name, summary)
     if not quiet:
-        print(f"seconds/action {sec:.2f} (mean over {n_actions} actions; CEM {iters} x {samples}; {TIMERS.share()})")
+        print(f"seconds/action {sec:.2f} (mean over {n_actions} actions; --search {cfg.search}, {iters} x {samples} "
+              f"samples; {TIMERS.share()})")
         print("accuracy vs threshold: " + "  ".join(f"{t:g}: {100 * a:.0f}%" for t, a in curve))
         print(f"wrote {out}/{summary_name}, per-goal json and goal | built pictures")
         print(f"accuracy {100 * n_ok / max(n, 1):.1f}% ({n_ok}/{n})  method {method}  goals {cfg.goals}")

@@ -303,6 +303,71 @@ def test_training_run_saves_resumes_inits_and_refuses(tiny_data, tmp_path):
         train.load_model(tmp_path / "future.pt")
 
 
+def test_continued_run_starts_from_the_loaded_weights_and_says_init_is_ignored_on_resume(tiny_data, tmp_path):
+    torch.manual_seed(0)
+    cfg = tiny_cfg(data=str(tiny_data), heldout=8, batch=8, warmup=2, save_every=1e9, eval_every=4, precision="fp32")
+    model = train.O2P2(cfg)
+    train.export_weights(model, cfg, tmp_path / "w.pt")
+    loaded = train.evaluate(train.load_model(tmp_path / "w.pt"), train.Pairs(cfg.data), np.arange(40, 48), "cpu")
+    train.train(train.TrainConfig(**{**cfg.__dict__, "out": str(tmp_path / "run"), "steps": 4, "init": str(tmp_path / "w.pt")}))
+    evals = json.loads((tmp_path / "run" / "metrics.json").read_text())["evals"]
+    assert [e["step"] for e in evals] == [0, 4]  # step 0 is the loaded model's own held-out line
+    assert abs(evals[0]["mse_I1"] - loaded["mse_I1"]) < 1e-6 and abs(evals[0]["mse_I0"] - loaded["mse_I0"]) < 1e-6
+    assert abs(evals[1]["mse_I1"] - loaded["mse_I1"]) > 1e-6  # and then it trains
+    # --init X into a folder that holds a checkpoint resumes that checkpoint, and says --init X is ignored
+    rc, log = run("train.py", "--tiny", "--data", cfg.data, "--out", str(tmp_path / "run"), "--heldout", "8", "--D", "32",
+                  "--percept-width", "4", "--physics-hidden", "32", "--render-width", "4", "--vgg", "none",
+                  "--steps", "5", "--init", "/etc/passwd")
+    assert rc == 0 and f"it started from {tmp_path / 'w.pt'}" in log and "--init /etc/passwd is ignored on resume" in log, log
+    # --init with weights of another size names both sizes
+    with pytest.raises(UserError, match="'D': 32.*'D': 48"):
+        train.init_from(train.O2P2(tiny_cfg(D=48)), tiny_cfg(D=48), str(tmp_path / "w.pt"))
+
+
+def test_latent_term_and_snapshots(tiny_data, tmp_path):
+    cfg = tiny_cfg(data=str(tiny_data), out=str(tmp_path / "run"), heldout=8, batch=8, steps=3, eval_every=3,
+                   warmup=1, save_every=1e9, latent_weight=0.1, snapshot_every=1e-9)
+    train.train(cfg)
+    hist = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    snaps = sorted((tmp_path / "run" / "snapshots").glob("step*.pt"))
+    assert len(snaps) == 3 and train.load_model(snaps[-1]).percept.D == 32
+    pairs = train.Pairs(str(tiny_data))
+    b = pairs.batch(np.arange(4), "cpu", with_S1=True)
+    model = train.O2P2(cfg)
+    out = model(b["S0"], b["valid"])
+    L = train.latent_loss(model, out["O_bar"], b["S1"], b["M1"])
+    L.backward()  # only f_physics is pulled: the target is stopped and O_bar reads O.detach()
+    assert L.item() > 0 and model.physics.f_trans[0].weight.grad is not None
+    assert model.percept.fc.weight.grad is None and model.render.image[0].weight.grad is None
+
+
+def test_train_py_tiny_runs_as_a_user_runs_it(tiny_data, tmp_path):
+    rc, log = run("train.py", "--tiny", "--data", str(tiny_data), "--out", str(tmp_path / "r"), "--heldout", "8",
+                  "--steps", "3", "--eval-every", "3", "--vgg", "none")
+    assert rc == 0, log
+    assert log.strip().splitlines()[-1].startswith("heldout mse_I0 ") and "mse_I1_copyI0" in log, log
+    for f in ("model.pt", "grid.png", "loss.png", "config.json", "metrics.json"):
+        assert (tmp_path / "r" / f).exists(), f
+
+
+def test_bench_runs_at_tiny_sizes(capsys):
+    from experiments import bench_train
+    res = bench_train.bench(data.cli(bench_train.BenchConfig, bench_train.PRESETS, ["--tiny", "--precision", "fp32"]))
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith("bench fp32 ") and " fast " in last and " speedup " in last and "matmul_bf16" in last, last
+    assert res["fp32"] > 0 and res["fast"] > 0
+
+
+def test_an_incomplete_dataset_says_how_many_pairs_and_how_to_resume(tiny_data, tmp_path):
+    part = tmp_path / "part"
+    part.mkdir()
+    (part / "config.json").write_text((tiny_data / "config.json").read_text())
+    first = sorted(tiny_data.glob("shard_*.npz"))[0]
+    (part / first.name).write_bytes(first.read_bytes())
+    with pytest.raises(UserError, match=r"holds 24 of its 48 pairs.*resume it with `python data.py --out"):
+        data.load_dataset(part)
+
+
 def test_train_bad_input_is_one_clear_line(tmp_path):
     rc, log = run("train.py", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "r"))
     assert rc == 2 and "no dataset at" in log and "Traceback" not in log, log
@@ -407,6 +472,68 @@ def test_action_cem_finds_shape_and_position():
     r = plan.cem(cost, plan.ActionDist(lo, hi), np.random.default_rng(0), iters=5, samples=300)
     assert r["x"][0] == 2 and r["cost"] < 0.05
     assert r["dist"].probs.min() >= 0.02 / (1 + 2 * 0.02) - 1e-9  # the floor: no shape ever at probability 0
+
+
+# -- the searches of lines 4-5 ---------------------------------------------------------------------
+def test_per_goal_finds_both_optima_where_one_cem_finds_one():
+    goals = np.array([[0.2, 0.2], [0.8, 0.8]])  # two goal objects; the cost of x is its distance to the nearer
+    dist = lambda x: np.linalg.norm(x[:, None] - goals, axis=-1)  # (M, 2)
+    cost = lambda x, r=None: dist(x).min(1) if r is None else dist(x)[:, r]
+    near = lambda xs, g: float(np.mean(np.linalg.norm(xs - goals[g], axis=1) < 0.05))  # share of draws at goal g
+    box = plan.BoxGaussian([0, 0], [1, 1])
+    one = plan.search_actions("cem", cost, 2, box, np.random.default_rng(0), 5, 200)
+    last = one[0]["history"][-1]["x"]  # one CEM's last round sits on one optimum only
+    assert sorted([near(last, 0), near(last, 1)])[0] == 0 and max(near(last, 0), near(last, 1)) > 0.5
+    per = plan.search_actions("per-goal", cost, 2, box, np.random.default_rng(0), 5, 200)
+    assert len(per) == 2 and all(len(h["x"]) == 100 for r in per for h in r["history"])  # the budget is shared
+    assert [near(r["history"][-1]["x"], g) > 0.5 for g, r in enumerate(per)] == [True, True]
+    assert [np.linalg.norm(r["x"] - goals[g]) < 0.02 for g, r in enumerate(per)] == [True, True]
+    rs = plan.search_actions("restarts", cost, 2, box, np.random.default_rng(0), 5, 201, restarts=3)
+    assert [len(r["history"][0]["x"]) for r in rs] == [67, 67, 67]
+
+
+def test_search_cem_reproduces_the_recorded_actions():
+    """--search cem at the training data's action range plans exactly the actions the planner
+    planned before the searches existed (recorded: the shipped model, 2 blocks of bridge/0, CEM 2 x 50)."""
+    goal = data.load_goals(GOALS / "bridge")[0]
+    goal = {**goal, "blocks": goal["blocks"][:2], "masks": goal["masks"][:2]}
+    cfg = plan.PlanConfig(iters=2, samples=50, threads=1, search="cem", action_range="train")
+    torch.set_num_threads(1)
+    ep = plan.Episode("ours", goal, cfg, np.random.default_rng([0, 0]), plan.Learned(train.load_model(cfg.checkpoint)),
+                      plan.ActionRenderer())
+    steps = ep.run()
+    recorded = [[2.0, -0.5026470918629881, -0.17287145514692068, 0.12786215976859838, 2.0678234591283626,
+                 0.14293646585022327, 0.3467729341094275, 1.0],
+                [0.0, 0.5954726790620071, -0.17735286331919883, -0.1, 1.8047619276071174, 0.36236739802983153, 1.0,
+                 0.490126718207609]]
+    assert [s["action"].tolist() for s in steps] == recorded and [s["goal_object"] for s in steps] == [0, 1]
+
+
+def test_goal_range_covers_the_goal_blocks():
+    lo, hi = plan.action_ranges(plan.PlanConfig())  # the default: --action-range goals
+    for name in ("bridge", "double-bridge", "pyramid", "spike", "stacked", "three-shapes", "sawyer"):
+        P = np.array([b.pos for g in data.load_goals(GOALS / name) for b in g["blocks"]])
+        fallen = P[:, 1] > 1.0  # two stacked blocks that fell towards the camera
+        assert fallen.sum() == (2 if name == "stacked" else 0)
+        assert (P[~fallen, :2] > lo[:2] + 0.05).all() and (P[~fallen, :2] < hi[:2] - 0.05).all(), name
+        assert (P[:, 2] < hi[2]).all()
+    with pytest.raises(UserError, match="unknown --action-range 'wide'"):
+        plan.action_ranges(plan.PlanConfig(action_range="wide"))
+
+
+def test_bad_search_and_a_budget_too_small_are_one_clear_line():
+    with pytest.raises(UserError, match=r"unknown --search 'beam': use one of cem, per-goal, restarts"):
+        plan.parse(["--search", "beam"])
+    with pytest.raises(UserError, match=r"shares 5 samples a round over 3 restarts.*raise the samples to 6"):
+        plan.parse(["--search", "restarts", "--restarts", "3", "--samples", "5"])
+    with pytest.raises(UserError, match=r"shares 9 samples a round over 5 goal objects left.*--search cem"):
+        plan.run(plan.PlanConfig(method="oracle-objects", goals=str(GOALS / "bridge"), limit=1, search="per-goal",
+                                 oracle_samples=9))
+    goal = {"id": "two", "blocks": [Block("cube", [0, 0, -0.1]), Block("cube", [1, 0, -0.1])], "image": None, "masks": None}
+    ep = plan.Episode("oracle-objects", goal, plan.PlanConfig(method="oracle-objects", search="per-goal", oracle_samples=3,
+                                                             oracle_iters=1), np.random.default_rng(0), None, None)
+    with pytest.raises(UserError, match="shares 3 samples a round over 2 goal objects left"):
+        ep.run()
 
 
 # -- Algorithm 1 ---------------------------------------------------------------------------------
