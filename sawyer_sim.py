@@ -12,7 +12,14 @@ Segmentation, as the paper's Sec. 4.4 (``segment``):
 1. colour filter: pixels whose HSV saturation and value exceed ``sat_min`` / ``val_min`` (the
    blocks' colours have S, V >= 0.5; floor and arm are grey);
 2. connected components (4-neighbours whose chromaticity r, g, b / (r + g + b) differs by less
-   than ``chroma_tol``: shading changes brightness, not chromaticity), kept if >= ``min_pixels``;
+   than ``chroma_tol``: shading changes brightness, not chromaticity), kept if >= ``min_pixels``.
+   They do not link across colour edges (``--edge-aware``, on): a pixel whose opposite
+   neighbours differ by more than ``edge_tol`` does not link, and joins its most similar
+   neighbouring component afterwards; touching components whose mean chromaticities differ by
+   less than ``merge_tol`` then link (the faces of one block).  Without this, the 1-2 blended
+   pixels of the 2x downsample chain two touching blocks into one segment in small steps.
+   Beyond the paper, ``--layer-cut`` (off) also splits segments at the image rows where the
+   0.8-high block layers meet (``SawyerWorld.layer_rows``); never for the embedder's held blocks;
 3. every pixel of a segment replaced by the segment's mean colour (``--mean-fill``);
 4. each mask replaced by its nearest neighbour in pixel MSE (= Hamming distance for binary masks)
    among the masks of our rendered training set (``MaskIndex``, ``--nn-masks``): masks of
@@ -39,7 +46,8 @@ rendered only for the best ``extra_frac`` (25%) of each CEM batch by object dist
 get the batch's largest pixel term (they are far from being elites anyway).
 The ablations are flags of SawyerConfig (so of experiments/sawyer_eval.py): ``--no-embedder``
 observes sampled actions as plan.py does (rendered in the training world); ``--no-extra-terms``,
-``--no-nn-masks`` and ``--no-mean-fill``.
+``--no-nn-masks``, ``--no-mean-fill`` and ``--no-edge-aware``.  ``--oracle-masks`` (not the
+paper, an upper bound) puts MuJoCo's true visible masks in place of steps 1-2.
 
 The robot.  We have no robot, so its closest honest stand-in is a 7-joint arm with a parallel
 gripper in MuJoCo, standing behind the block world of data.py (``SawyerWorld`` is a ``data.World``
@@ -87,7 +95,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +128,12 @@ class SawyerConfig:
     "segmentation step 4: replace each mask by its nearest training mask"
     mean_fill: bool = True
     "segmentation step 3: fill each segment with its mean colour"
+    edge_aware: bool = True
+    "segmentation step 2: pixels on a colour edge do not link (off: neighbours link across the blended pixels between blocks)"
+    layer_cut: bool = False
+    "beyond the paper: also split segments at the image rows where the block layers (0.8 high) meet; never for the held-block views"
+    oracle_masks: bool = False
+    "not the paper, an upper bound: MuJoCo's true visible masks in place of segmentation steps 1-2 (steps 3-4 still run)"
     w_obs: float = 10.0
     "weight of L2(f_render(o_bar), s_goal) (mean squared pixel error of [0, 1] pixels, times the mean distance between goal objects)"
     w_move: float = 10.0
@@ -152,13 +166,17 @@ class SawyerConfig:
 
 @dataclass
 class SegConfig:
-    """The segmentation's thresholds (steps 1-2 of the module docstring) and its two switches (steps 3-4)."""
+    """The segmentation's thresholds (steps 1-2 of the module docstring) and its switches (steps 2-4)."""
     sat_min: float = 0.22
     val_min: float = 0.25
     chroma_tol: float = 0.08
     min_pixels: int = 20
     mean_fill: bool = True
     nn_masks: bool = True
+    edge_aware: bool = True  # step 2: pixels on a colour edge do not link (False: every similar neighbour links)
+    edge_tol: float = 0.05  # a pixel is on a colour edge when its opposite neighbours' chromaticity differs by more
+    merge_tol: float = 0.04  # then touching components whose mean chromaticities differ by less link (edge_aware only)
+    layer_rows: tuple = ()  # beyond the paper (--layer-cut): image rows where the block layers meet; () = no cut
 
 
 # ==============================================================================================
@@ -167,9 +185,9 @@ class SegConfig:
 # ----------------------------------------------------------------------------------------------
 # Segmentation of camera images (Sec. 4.4): colour filter, components, mean colour, nearest mask
 # ----------------------------------------------------------------------------------------------
-def colour_filter(img: np.ndarray, sat_min: float = 0.3, val_min: float = 0.25) -> np.ndarray:
+def colour_filter(img: np.ndarray, sat_min: float = 0.22, val_min: float = 0.25) -> np.ndarray:
     """Pixels coloured like a block: HSV saturation (max - min) / max > sat_min and value
-    max > val_min.  img uint8 (H, W, 3) -> bool (H, W).
+    max > val_min (the defaults are SegConfig's, what ``segment`` runs).  img uint8 (H, W, 3) -> bool (H, W).
 
     >>> colour_filter(np.array([[[200, 40, 40], [180, 180, 175], [20, 5, 5]]], np.uint8)).tolist()
     [[True, False, False]]
@@ -179,41 +197,145 @@ def colour_filter(img: np.ndarray, sat_min: float = 0.3, val_min: float = 0.25) 
     return ((mx - mn) / np.maximum(mx, 1e-6) > sat_min) & (mx > val_min)
 
 
-def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.06, min_pixels: int = 10) -> np.ndarray:
-    """Connected components of ``keep`` (4-neighbours), two neighbours joined when their
-    chromaticity rgb / (r + g + b) differs by less than ``chroma_tol`` (max over channels);
-    components of at least ``min_pixels`` pixels, largest first, as bool (K, H, W).
+def colour_edges(chroma: np.ndarray, keep: np.ndarray, edge_tol: float) -> np.ndarray:
+    """Kept pixels on a colour edge: the chromaticity of their two kept neighbours on opposite
+    sides (left and right, or above and below) differs by more than ``edge_tol`` in some channel.
+    A 1-2 pixel blend between two blocks is such an edge even where each step along it is small.
+    chroma (H, W, 3), keep (H, W) -> bool (H, W).
+
+    >>> c = np.zeros((1, 5, 3)); c[0, :, 0] = [0.6, 0.6, 0.5, 0.4, 0.4]
+    >>> colour_edges(c, np.ones((1, 5), bool), 0.15).astype(int).tolist()
+    [[0, 0, 1, 0, 0]]
+    """
+    e = np.zeros(keep.shape, bool)
+    e[:, 1:-1] = keep[:, :-2] & keep[:, 2:] & (np.abs(chroma[:, :-2] - chroma[:, 2:]).max(-1) > edge_tol)
+    e[1:-1] |= keep[:-2] & keep[2:] & (np.abs(chroma[:-2] - chroma[2:]).max(-1) > edge_tol)
+    return e & keep
+
+
+def _link(right: np.ndarray, down: np.ndarray) -> np.ndarray:
+    """Connected components of a 4-neighbour graph: right (H, W-1) links (r, c)-(r, c+1), down
+    (H-1, W) links (r, c)-(r+1, c).  Returns each pixel's label, the smallest flat index of its
+    component, (H, W) (label propagation until nothing changes)."""
+    H, W = right.shape[0], right.shape[1] + 1
+    lab = np.arange(H * W).reshape(H, W)
+    while True:
+        old = lab.copy()
+        pair = np.where(right, np.minimum(lab[:, :-1], lab[:, 1:]), H * W)  # (H, W-1)
+        lab[:, :-1], lab[:, 1:] = np.minimum(lab[:, :-1], pair), np.minimum(lab[:, 1:], pair)
+        pair = np.where(down, np.minimum(lab[:-1], lab[1:]), H * W)  # (H-1, W)
+        lab[:-1], lab[1:] = np.minimum(lab[:-1], pair), np.minimum(lab[1:], pair)
+        if (lab == old).all():
+            return lab
+
+
+def merge_similar(idx: np.ndarray, chroma: np.ndarray, merge_tol: float) -> np.ndarray:
+    """Link touching components whose mean chromaticities differ by less than ``merge_tol`` (max
+    over channels), closest pair first, means recomputed after each link: the faces of one block
+    that an edge line cut apart.  Means of whole components cannot chain along a blend as pixels
+    do.  idx (H, W) component of each pixel (-1: none) -> idx with merged components relabelled 0..K'-1."""
+    idx = idx.copy()
+    while True:
+        K = idx.max() + 1
+        if K < 2:
+            return idx
+        on = idx >= 0
+        means = np.zeros((K, 3))
+        np.add.at(means, idx[on], chroma[on])
+        means /= np.maximum(np.bincount(idx[on], minlength=K), 1)[:, None]  # (K, 3)
+        a = np.concatenate([idx[:, :-1].ravel(), idx[:-1].ravel()])
+        b = np.concatenate([idx[:, 1:].ravel(), idx[1:].ravel()])
+        touch = (a >= 0) & (b >= 0) & (a != b)
+        if not touch.any():
+            return idx
+        pairs = np.unique(np.sort(np.stack([a[touch], b[touch]], 1), 1), axis=0)  # (P, 2) touching components
+        d = np.abs(means[pairs[:, 0]] - means[pairs[:, 1]]).max(1)
+        if d.min() >= merge_tol:
+            return idx
+        i, j = pairs[d.argmin()]
+        idx[idx == j] = i
+        idx[idx > j] -= 1
+
+
+def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.08, min_pixels: int = 20,
+               edge_aware: bool = True, edge_tol: float = 0.05, merge_tol: float = 0.04) -> np.ndarray:
+    """Connected components of ``keep`` (4-neighbours), two neighbours linked when their
+    chromaticity rgb / (r + g + b) differs by less than ``chroma_tol`` (max over channels).
+    With ``edge_aware``, pixels on a colour edge (``colour_edges``) do not link; afterwards each
+    joins the neighbouring component whose mean chromaticity is nearest (repeated until the
+    edge bands are filled); edge pixels with no component beside them link among themselves.
+    Without it, small steps chain across the blended pixels between two blocks and merge them.
+    Components of at least ``min_pixels`` pixels, largest first, as bool (K, H, W).
 
     >>> img = np.zeros((4, 6, 3), np.uint8); img[:, :3] = (200, 30, 30); img[:, 3:] = (30, 30, 200)
     >>> components(img, np.ones((4, 6), bool), min_pixels=4).sum((1, 2)).tolist()
     [12, 12]
     """
     x = img.astype(np.float32)
-    chroma = x / np.maximum(x.sum(-1, keepdims=True), 1.0)
+    chroma = x / np.maximum(x.sum(-1, keepdims=True), 1.0)  # (H, W, 3)
     H, W = keep.shape
-    parent = np.arange(H * W)
+    edge = colour_edges(chroma, keep, edge_tol) if edge_aware else np.zeros_like(keep)
+    core = keep & ~edge
+    near = lambda a, b: np.abs(a - b).max(-1) < chroma_tol
+    lab = _link(core[:, :-1] & core[:, 1:] & near(chroma[:, :-1], chroma[:, 1:]),
+                core[:-1] & core[1:] & near(chroma[:-1], chroma[1:]))
+    idx = np.full((H, W), -1)
+    ids, idx[core] = np.unique(lab[core], return_inverse=True)
+    if edge.any():
+        K = len(ids)
+        means = np.zeros((K, 3))
+        np.add.at(means, idx[core], chroma[core])
+        means /= np.maximum(np.bincount(idx[core], minlength=K), 1)[:, None]  # (K, 3) mean chromaticity of each core
+        pending = edge.copy()
+        while pending.any():
+            pad = np.pad(idx, 1, constant_values=-1)
+            best, best_d = np.full((H, W), -1), np.full((H, W), np.inf)
+            for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+                nb = pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]  # (H, W) the neighbour's component
+                d = np.where(nb >= 0, np.abs(chroma - means[np.maximum(nb, 0)]).max(-1), np.inf)
+                better = d < best_d
+                best[better], best_d[better] = nb[better], d[better]
+            take = pending & (best >= 0)
+            if not take.any():
+                break
+            idx[take] = best[take]
+            pending &= ~take
+        if pending.any():  # edge pixels with no component beside them: linked among themselves
+            lab = _link(pending[:, :-1] & pending[:, 1:] & near(chroma[:, :-1], chroma[:, 1:]),
+                        pending[:-1] & pending[1:] & near(chroma[:-1], chroma[1:]))
+            idx[pending] = K + np.unique(lab[pending], return_inverse=True)[1]
+        idx = merge_similar(idx, chroma, merge_tol)
+    counts = np.bincount(idx[keep], minlength=1) if keep.any() else np.zeros(0, int)
+    order = [k for k in np.argsort(-counts, kind="stable") if counts[k] >= min_pixels]
+    return np.stack([idx == k for k in order]) if order else np.zeros((0, H, W), bool)
 
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
 
-    right = keep[:, :-1] & keep[:, 1:] & (np.abs(chroma[:, :-1] - chroma[:, 1:]).max(-1) < chroma_tol)
-    down = keep[:-1] & keep[1:] & (np.abs(chroma[:-1] - chroma[1:]).max(-1) < chroma_tol)
-    for r, c in zip(*np.nonzero(right)):
-        a, b = find(r * W + c), find(r * W + c + 1)
-        if a != b:
-            parent[b] = a
-    for r, c in zip(*np.nonzero(down)):
-        a, b = find(r * W + c), find((r + 1) * W + c)
-        if a != b:
-            parent[b] = a
-    roots = np.array([find(i) for i in range(H * W)]).reshape(H, W)
-    labels, counts = np.unique(roots[keep], return_counts=True)
-    order = np.argsort(-counts, kind="stable")
-    return np.stack([roots == labels[i] for i in order if counts[i] >= min_pixels] or [np.zeros((H, W), bool)])[
-        : sum(counts >= min_pixels)]
+def layer_cut(masks: np.ndarray, rows, min_pixels: int = 20) -> np.ndarray:
+    """Beyond the paper (``--layer-cut``): split every mask at the image ``rows`` where the block
+    layers meet (blocks are 0.8 high, so blocks at rest on each other meet there), so that two
+    stacked blocks of one colour become two segments.  A piece smaller than ``min_pixels`` or
+    than 3 rows (a quarter of a layer: the rows are known to a pixel) stays with the nearest
+    larger piece of its mask.  bool (K, H, W) -> bool (K', H, W), largest first.
+
+    >>> m = np.zeros((1, 8, 4), bool); m[0, 1:7] = True
+    >>> layer_cut(m, [4.0], 4).sum((1, 2)).tolist(), layer_cut(m, [6.0], 4).sum((1, 2)).tolist()
+    ([12, 12], [24])
+    """
+    if not len(rows) or not len(masks):
+        return masks
+    H = masks.shape[1]
+    band = np.searchsorted(np.sort(np.asarray(rows, float)), np.arange(H) + 0.5)  # (H,) the layer of each image row
+    out = []
+    for m in masks:
+        size = np.bincount(band, weights=m.sum(1), minlength=len(rows) + 1)  # pixels of m in each layer
+        height = np.bincount(band, weights=m.any(1), minlength=len(rows) + 1)  # rows of m in each layer
+        present = np.flatnonzero(size)
+        big = present[(size[present] >= min_pixels) & (height[present] >= 3)]
+        big = big if len(big) else present[[size[present].argmax()]]
+        owner = big[np.abs(np.arange(len(size))[:, None] - big[None]).argmin(1)]  # each layer -> nearest big layer
+        out += [m & (owner[band] == b)[:, None] for b in big]
+    out = np.stack(out)
+    return out[np.argsort(-out.sum((1, 2)), kind="stable")]
 
 
 class MaskIndex:
@@ -265,11 +387,19 @@ class MaskIndex:
         return np.unpackbits(self.bits[best], axis=1).reshape(-1, data.IMG, data.IMG).astype(bool)
 
 
-def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None) -> tuple[np.ndarray, np.ndarray]:
+def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None,
+            true_masks: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A camera image -> its object segments as the model sees them: (segments uint8 (K, 64, 64, 3),
     masks bool (K, 64, 64)).  Steps 1-4 of the module docstring; ``seg.mean_fill`` and
-    ``seg.nn_masks`` switch steps 3 and 4 (the ablations)."""
-    masks = components(img, colour_filter(img, seg.sat_min, seg.val_min), seg.chroma_tol, seg.min_pixels)
+    ``seg.nn_masks`` switch steps 3 and 4 (the ablations).  ``true_masks`` (N, 64, 64), the
+    oracle (``--oracle-masks``, not the paper): MuJoCo's visible masks in place of steps 1-2."""
+    if true_masks is not None:
+        masks = true_masks[np.argsort(-true_masks.sum((1, 2)), kind="stable")]  # largest first, as components
+        masks = masks[masks.sum((1, 2)) >= seg.min_pixels]
+    else:
+        masks = components(img, colour_filter(img, seg.sat_min, seg.val_min), seg.chroma_tol, seg.min_pixels,
+                           seg.edge_aware, seg.edge_tol, seg.merge_tol)
+        masks = layer_cut(masks, seg.layer_rows, seg.min_pixels)
     if not len(masks):
         return np.zeros((0, data.IMG, data.IMG, 3), np.uint8), masks
     colours = np.stack([img[m].mean(0) for m in masks])  # (K, 3) mean colour inside each raw segment
@@ -356,13 +486,14 @@ def held_views(n_blocks: int = 16, positions: int = 100, seed: int = 0, cache: s
     return out
 
 
-def embedder_targets(views: dict, learned, seg: SegConfig, index) -> tuple[np.ndarray, torch.Tensor]:
+def embedder_targets(views: dict, learned, seg: SegConfig, index, oracle: bool = False) -> tuple[np.ndarray, torch.Tensor]:
     """What the perception module says about each held block: f_percept of the segment (steps
     1-4) that overlaps the block's true mask most.  Returns (actions (P', 8), o (P', D)) for the
-    views where that segment covers the block with IoU > 0.3."""
+    views where that segment covers the block with IoU > 0.3.  ``oracle``: the true mask in
+    place of steps 1-2 (``--oracle-masks``)."""
     keep, S = [], []
     for i, (img, true) in enumerate(zip(views["images"], views["masks"])):
-        segs, masks = segment(img, seg, index)
+        segs, masks = segment(img, seg, index, true[None] if oracle else None)
         if not len(masks):
             continue
         iou = (masks & true).sum((1, 2)) / np.maximum((masks | true).sum((1, 2)), 1)
@@ -437,14 +568,15 @@ class Builder:
         model = train.load_model(cfg.checkpoint)
         self.model = model
         self.learned = plan.Learned(model, physics=True)
-        self.seg = SegConfig(mean_fill=cfg.mean_fill, nn_masks=cfg.nn_masks)
-        self.index = MaskIndex(f"data/sawyer_masks_{cfg.mask_pairs}", cfg.mask_pairs, quiet=quiet) if cfg.nn_masks else None
         self.world = SawyerWorld(6)
+        self.seg_held = SegConfig(mean_fill=cfg.mean_fill, nn_masks=cfg.nn_masks, edge_aware=cfg.edge_aware)  # held blocks hang at any height: no layer cut
+        self.seg = replace(self.seg_held, layer_rows=tuple(self.world.layer_rows()) if cfg.layer_cut else ())
+        self.index = MaskIndex(f"data/sawyer_masks_{cfg.mask_pairs}", cfg.mask_pairs, quiet=quiet) if cfg.nn_masks else None
         self.embedder, self.embed_loss = None, []
         if cfg.embedder:
             t = time.time()
             views = held_views(cfg.embed_blocks, cfg.embed_positions)
-            acts, o = embedder_targets(views, self.learned, self.seg, self.index)
+            acts, o = embedder_targets(views, self.learned, self.seg_held, self.index, cfg.oracle_masks)
             self.embedder, self.embed_loss = train_embedder(acts, o, cfg.embed_seconds, cfg.embed_steps, quiet=quiet)
             self.embed_seconds = time.time() - t
         self.renderer = None if cfg.embedder else plan.ActionRenderer()
@@ -452,7 +584,8 @@ class Builder:
     def observe_camera(self) -> torch.Tensor:
         """Line 3 (and the goal): the real camera image, segmented (steps 1-4), as the model's
         input (K, 3, 64, 64)."""
-        segs, _ = segment(self.world.camera(), self.seg, self.index)
+        img = self.world.camera()
+        segs, _ = segment(img, self.seg, self.index, self.world.camera_masks() if self.cfg.oracle_masks else None)
         return images(segs) if len(segs) else torch.zeros(0, 3, data.IMG, data.IMG)
 
     @torch.no_grad()
@@ -768,6 +901,22 @@ class SawyerWorld(World):
         seg = self.real.render()[::-1][..., 0]
         self.real.disable_segmentation_rendering()
         return data.visible_masks(seg, self.model.body_geomadr[self.active])  # World.masks' rule
+
+    def layer_rows(self, camera: str = "real", y: float = 0.15, layers: int = 3) -> list[float]:
+        """Beyond the paper (``--layer-cut``): the image rows (64 x 64, row 0 at the top, as
+        ``camera()``) where blocks resting in layers meet, z = FLOOR_Z + 0.8 k (k = 1..layers), seen
+        on the blocks' front faces at the workspace's middle depth (y = -0.25 + 0.4): pinhole
+        projection with the camera's pose and fovy."""
+        m, d = self.model, self.data
+        mujoco.mj_forward(m, d)  # the camera's pose (fixed in the world) is valid after a forward pass
+        c = m.camera(camera).id
+        pos, R = d.cam_xpos[c], d.cam_xmat[c].reshape(3, 3)  # R: the camera's axes (columns) in the world
+        f = data.IMG / 2 / np.tan(np.radians(m.cam_fovy[c]) / 2)  # focal length in pixels
+        rows = []
+        for k in range(1, layers + 1):
+            p = R.T @ (np.array([0.0, y, data.FLOOR_Z + 2 * data.HALF["cube"][2] * k]) - pos)  # camera frame, looks along -z
+            rows.append(float(data.IMG / 2 + f * p[1] / -p[2]))  # the image is flipped: the camera's up is world -z
+        return rows
 
     def close(self) -> None:
         super().close()
