@@ -4,10 +4,15 @@ goals/sawyer from camera images (O2P2, Janner et al. ICLR 2019, Sec. 4.4 and app
     python -m experiments.sawyer_eval                         # 25 goals, last line `sawyer built n/25`
     python -m experiments.sawyer_eval --no-extra-terms        # an ablation (also --no-nn-masks, --no-mean-fill, --no-embedder)
     python -m experiments.sawyer_eval --true-actions          # pick and place alone, with the goals' true actions
+    python -m experiments.sawyer_eval --seeds 0,1             # one run per seed, the mean last (one run varies by ~2 goals)
+    python -m experiments.sawyer_eval --oracle-masks          # MuJoCo's true masks in place of segmentation (an upper bound)
+    python -m experiments.sawyer_eval --probe-segments        # the count probe: segments against the true masks, no building
     python -m experiments.sawyer_eval --make-goals            # (re)write goals/sawyer
 
-Outputs go under runs/sawyer/ by default: OUT.json (every goal, the config), OUT.png (goal | final
-camera image, green = built) and OUT_strip.png (the first build frame by frame).  The committed
+``--layer-cut`` (beyond the paper) and ``--no-edge-aware`` (the old chaining) change the
+segmentation for every one of these.  Outputs go under runs/sawyer/ by default: OUT.json (every
+goal, the config), OUT.png (goal | final camera image, green = built) and OUT_strip.png (the
+first build frame by frame); the probe writes runs/sawyer/probe.json and probe.png.  The committed
 results are refreshed with ``--out results/sawyer_eval --strip results/sawyer_strip.png`` (and
 ``--true-actions --out results/sawyer_true_actions``).  Measured numbers: README, section 4.
 """
@@ -15,15 +20,15 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 import data
 import plan
-from data import UserError
-from sawyer_sim import PICKABLE, WORKSPACE, Builder, SawyerConfig, SawyerWorld
+from data import Block, UserError
+from sawyer_sim import PICKABLE, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, segment
 
 
 @dataclass
@@ -43,6 +48,10 @@ class SawyerEvalConfig(SawyerConfig):
     "where the frame strip of the first build goes (default PREFIX_strip.png)"
     place_tol: float = 0.1
     "with --true-actions: a placement counts when the block rests within this of its target (max over x, y, z)"
+    probe_segments: bool = False
+    "instead of building: segment the goal images, the views while building and 4 recoloured copies of each goal; compare with MuJoCo's true masks"
+    seeds: str = ""
+    "comma-separated seeds, e.g. 0,1: one evaluation each (PREFIX_seedS.*), then their mean (one run varies by about 2 goals)"
 
 
 PRESETS = {"tiny": dict(limit=2, samples=60, iters=2, embed_steps=300),
@@ -90,13 +99,13 @@ def load_sawyer_goals(cfg: SawyerEvalConfig) -> list[dict]:
     return goals
 
 
-def evaluate(cfg: SawyerEvalConfig) -> dict:
+def evaluate(cfg: SawyerEvalConfig, builder: Builder | None = None) -> dict:
     """Build every goal; write OUT.json, OUT.png (goal | final camera image) and the frame strip."""
     t_start = time.time()
     out = cfg.out or "runs/sawyer/eval"
     strip = cfg.strip or f"{out}_strip.png"
     goals = load_sawyer_goals(cfg)
-    builder = Builder(cfg)
+    builder = builder or Builder(cfg)
     prog = data.Progress(len(goals), unit="goals", name="sawyer", every=0.0)
     results, pics = [], []
     for j, g in enumerate(goals):
@@ -125,7 +134,7 @@ def evaluate(cfg: SawyerEvalConfig) -> dict:
     print(f"seconds/planned action {summary['plan_seconds_per_action']:.2f} (CEM {cfg.iters} x {cfg.samples}, "
           f"{'embedder' if cfg.embedder else 'rendering path'}); segment count right on {summary['segments_match']}/{len(results)} goals; "
           f"{summary['seconds']:.0f}s in all")
-    print(f"sawyer built {n_ok}/{len(results)}")
+    print(f"sawyer built {n_ok}/{len(results)} (seed {cfg.seed})")
     return summary
 
 
@@ -155,12 +164,141 @@ def true_actions(cfg: SawyerEvalConfig) -> dict:
     return out
 
 
+def probe_views(goals: list[dict], rng: np.random.Generator, copies: int = 4) -> list[tuple[str, int, list]]:
+    """The scenes the count probe shows the real camera: (kind, goal id, blocks).  Each goal; the
+    structure while it is built (its first k blocks bottom up, k = 1 .. n-1, as the camera sees
+    them between actions); ``copies`` copies of each goal in random colours (data.random_rgb)."""
+    views = []
+    for g in goals:
+        views.append(("goal images", g["id"], g["blocks"]))
+    for g in goals:
+        up = sorted(g["blocks"], key=lambda b: b.pos[2])
+        views += [("views while building", g["id"], up[:k]) for k in range(1, len(up))]
+    for g in goals:
+        for _ in range(copies):
+            views.append(("recoloured goals", g["id"], [Block(b.shape, b.pos, b.quat, data.random_rgb(rng)) for b in g["blocks"]]))
+    return views
+
+
+def overlap(masks: np.ndarray, true: np.ndarray) -> dict:
+    """Segments (K, H, W) against true masks (N, H, W): whether K = N, each block's best IoU, and
+    how many blocks share their segment (the segment holding most of their pixels) with another."""
+    inter = (true[:, None] & masks[None]).sum((2, 3))  # (N, K)
+    union = (true[:, None] | masks[None]).sum((2, 3))
+    iou = (inter / np.maximum(union, 1)).max(1) if len(masks) else np.zeros(len(true))
+    owner = inter.argmax(1) if len(masks) else np.full(len(true), -1)
+    owner = np.where(inter.max(1, initial=0) > 0, owner, -1)
+    shared = sum(o >= 0 and (owner == o).sum() > 1 for o in owner)
+    return dict(n_true=len(true), n_seg=len(masks), right=len(masks) == len(true), iou=iou.round(3).tolist(),
+                merged=int(shared), missed=int((owner < 0).sum()))
+
+
+def probe_segments(cfg: SawyerEvalConfig) -> dict:
+    """The count probe: segmentation steps 1-2 (as ``cfg`` sets them: --edge-aware, --layer-cut)
+    on the real camera's images of ``probe_views`` and on the goal set's own images (the
+    training camera, its masks.npz), against the true visible masks.  Prints one line per kind
+    of view; writes PREFIX.json and PREFIX.png (goal image | segments | true masks)."""
+    goals = load_sawyer_goals(cfg)
+    missing = [g["id"] for g in goals if g["masks"] is None or g["image"] is None]
+    if missing:
+        raise UserError(f"{cfg.goals} has no true masks (masks.npz) or image for goal {missing[0]}: the count probe "
+                        f"compares segments with them; write the set with "
+                        f"`python -m experiments.sawyer_eval --make-goals --goals {cfg.goals}`")
+    t0 = time.time()
+    w = SawyerWorld(6)
+    seg = SegConfig(mean_fill=False, nn_masks=False, edge_aware=cfg.edge_aware)
+    real = replace(seg, layer_rows=tuple(w.layer_rows("real")) if cfg.layer_cut else ())
+    train_cam = replace(seg, layer_rows=tuple(w.layer_rows("cam")) if cfg.layer_cut else ())
+    rows, pics = [], []
+    for kind, gid, blocks in probe_views(goals, np.random.default_rng([cfg.seed, 7])):
+        w.reset(blocks)
+        img = w.camera()
+        true = w.camera_masks()
+        masks = segment(img, real, None)[1]
+        rows.append(dict(kind=kind, goal=gid, **overlap(masks, true)))
+        if kind == "goal images":
+            pics.append([img, label_image(masks), label_image(true)])
+    for g in goals:  # the stored goal images: the training camera, no shadows or noise
+        masks = segment(g["image"], train_cam, None)[1]
+        rows.append(dict(kind="stored goal images", goal=g["id"], **overlap(masks, g["masks"][g["masks"].any((1, 2))])))
+    w.close()
+    summary = {}
+    for kind in dict.fromkeys(r["kind"] for r in rows):
+        rs = [r for r in rows if r["kind"] == kind]
+        iou = np.concatenate([r["iou"] for r in rs])
+        s = dict(views=len(rs), right=sum(r["right"] for r in rs), under=sum(r["n_seg"] < r["n_true"] for r in rs),
+                 over=sum(r["n_seg"] > r["n_true"] for r in rs), blocks=len(iou), merged=sum(r["merged"] for r in rs),
+                 missed=sum(r["missed"] for r in rs), iou_mean=float(iou.mean()), iou_median=float(np.median(iou)),
+                 iou_below_half=int((iou < 0.5).sum()))
+        summary[kind] = s
+        print(f"probe {kind:<20s} count right {s['right']:3d}/{s['views']} ({100 * s['right'] / s['views']:.0f}%; "
+              f"{s['under']} under, {s['over']} over)  {s['blocks']} blocks: IoU mean {s['iou_mean']:.2f}, "
+              f"median {s['iou_median']:.2f}, {s['iou_below_half']} below 0.5; {s['merged']} in merged segments, "
+              f"{s['missed']} missed", flush=True)
+    out = cfg.out or "runs/sawyer/probe"
+    variant = ("edge-aware" if cfg.edge_aware else "plain linking") + (" + layer cut" if cfg.layer_cut else "")
+    data.write_json(out + ".json", dict(variant=variant, summary=summary, views=rows, seconds=time.time() - t0,
+                                        config=asdict(cfg)))
+    data.write_png(out + ".png", data.image_grid([sum(pics[i:i + 5], []) for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
+    print(f"wrote {out}.json, {out}.png (goal image | segments | true masks); {variant}; {time.time() - t0:.0f}s")
+    return summary
+
+
+def label_image(masks: np.ndarray) -> np.ndarray:
+    """Masks (K, H, W) -> one uint8 image (H, W, 3), mask k in a fixed colour k (black: none)."""
+    palette = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
+                        [145, 30, 180], [70, 240, 240], [240, 50, 230]], np.uint8)
+    img = np.zeros((*masks.shape[1:], 3), np.uint8)
+    for k, m in enumerate(masks):
+        img[m] = palette[k % len(palette)]
+    return img
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0,1' -> [0, 1]; anything else is one clear line.
+
+    >>> parse_seeds("0, 1")
+    [0, 1]
+    """
+    try:
+        seeds = [int(s) for s in text.split(",")]
+    except ValueError:
+        raise UserError(f"--seeds {text!r}: give comma-separated integers, e.g. --seeds 0,1")
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds {text!r} repeats a seed: give each once, e.g. --seeds 0,1")
+    return seeds
+
+
+def evaluate_seeds(cfg: SawyerEvalConfig) -> dict:
+    """``evaluate`` once per seed of --seeds with one Builder (the model, mask index and
+    embedder do not depend on the seed), each to PREFIX_seedS; the last line is the mean."""
+    seeds = parse_seeds(cfg.seeds)
+    out = cfg.out or "runs/sawyer/eval"
+    builder = Builder(cfg)
+    built = []
+    for s in seeds:
+        built.append(evaluate(replace(cfg, seed=s, out=f"{out}_seed{s}", strip=cfg.strip and f"{cfg.strip[:-4]}_seed{s}.png"),
+                              builder)["built"])
+    n = len(load_sawyer_goals(cfg))
+    mean = float(np.mean(built))
+    data.write_json(out + "_seeds.json", dict(seeds=seeds, built=built, mean=mean, n=n, config=asdict(cfg)))
+    print(f"wrote {out}_seeds.json")
+    print(f"sawyer built mean {mean:.1f}/{n} over seeds {','.join(map(str, seeds))} ({', '.join(f'{b}/{n}' for b in built)})")
+    return dict(seeds=seeds, built=built, mean=mean)
+
+
 def main(argv=None):
     cfg = data.cli(SawyerEvalConfig, PRESETS, argv, description=__doc__.split("\n")[0])
     if cfg.iters < 1 or cfg.samples < 2 or not 0 < cfg.extra_frac <= 1:
         raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
+    if cfg.seeds:
+        parse_seeds(cfg.seeds)  # a bad list is refused before anything runs
     if cfg.make_goals:
         print(f"wrote {make_goals(cfg.goals)}")
+    elif cfg.probe_segments:
+        probe_segments(cfg)
+    elif cfg.seeds:
+        evaluate_seeds(cfg)
     elif cfg.true_actions:
         true_actions(cfg)
     else:

@@ -83,3 +83,79 @@ def test_moved_plan_flags_point_to_their_scripts():
     assert p.returncode == 2 and "python -m experiments.table1" in p.stderr and "Traceback" not in p.stderr, p.stderr
     with pytest.raises(data.UserError, match="python -m experiments.figures"):
         plan.parse(["--figures"])
+
+
+# ---------------------------------------------------------------------------------------------
+# The Sawyer's segmentation (sawyer_sim.py, Sec. 4.4) and its count probe (sawyer_eval --probe-segments)
+# ---------------------------------------------------------------------------------------------
+def test_two_touching_blocks_with_a_blended_edge_are_two_segments():
+    import sawyer_sim as S
+    A, B = np.array([200, 100, 60.0]), np.array([150, 100, 110.0])  # chromaticity 0.14 apart
+    img = np.zeros((16, 30, 3))
+    img[:, :14], img[:, 16:] = A, B
+    img[:, 14], img[:, 15] = A + (B - A) / 3, A + 2 * (B - A) / 3  # the downsample's blend: steps of 0.05
+    img = np.clip(img + np.random.default_rng(0).normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+    keep = S.colour_filter(img)
+    assert keep.all()
+    assert len(S.components(img, keep, edge_aware=False)) == 1  # the plain rule chains across the blend
+    masks = S.components(img, keep)  # edge-aware: the blended columns do not link
+    assert len(masks) == 2 and masks[:, :, :14].any(0).all() and masks[:, :, 16:].any(0).all()
+    left = masks[int(masks[0, 0, 0] == 0)]
+    assert left[:, :14].all() and not left[:, 16:].any()  # each block whole, and only itself
+
+
+def test_a_single_rendered_block_is_not_split_and_the_layer_cut_splits_a_one_colour_stack():
+    import sawyer_sim as S
+    w = S.SawyerWorld(1)
+    seg = S.SegConfig(nn_masks=False)
+    for shape, yaw, rgb in (("cube", 0.6, [0.9, 0.85, 0.3]), ("horizontal_rectangle", 0.0, [0.2, 0.5, 0.9])):
+        w.reset([data.Block(shape, [-0.4, -0.3, -0.1], data.yaw_quat(yaw), rgb)])
+        assert len(S.segment(w.camera(), seg, None)[1]) == 1, shape  # two lit faces, a highlight: one segment
+    red = [0.9, 0.2, 0.2]
+    w.reset([data.Block("cube", [0.0, -0.25, -0.1], data.yaw_quat(0.0), red),
+             data.Block("horizontal_rectangle", [0.0, -0.25, 0.7], data.yaw_quat(0.0), red)])
+    img, true = w.camera(), w.camera_masks()
+    rows = w.layer_rows()
+    mid = [float(np.flatnonzero(t.any(1)).mean()) for t in true]  # the cube's and the rectangle's middle rows
+    assert mid[1] < rows[0] < mid[0] and abs(rows[0] - rows[1] - 12) < 1  # layers 0.8 apart are ~12 rows here
+    assert len(S.segment(img, seg, None)[1]) == 1  # the paper's rule cannot split one colour
+    cut = S.segment(img, S.SegConfig(nn_masks=False, layer_rows=tuple(rows)), None)[1]
+    assert len(cut) == 2 and all(((c & t).sum() / c.sum()) > 0.9 for c, t in zip(cut, true[[1, 0]])), cut.sum((1, 2))
+    w.close()
+
+
+def test_probe_segments_on_two_goals_and_its_bad_input(tmp_path, capsys):
+    out = tmp_path / "probe"
+    cfg = data.cli(sawyer_eval.SawyerEvalConfig, sawyer_eval.PRESETS,
+                   ["--probe-segments", "--limit", "2", "--out", str(out)])
+    summary = sawyer_eval.probe_segments(cfg)
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [l.split("count right")[0].split(None, 1)[1].strip() for l in lines[:4]] == \
+        ["goal images", "views while building", "recoloured goals", "stored goal images"], lines
+    s = summary["views while building"]
+    assert summary["goal images"]["views"] == 2 and summary["recoloured goals"]["views"] == 8 and s["views"] == 1 + 2
+    assert 0 <= s["right"] <= s["views"] and 0 < s["iou_mean"] <= 1
+    saved = json.loads(out.with_suffix(".json").read_text())
+    assert saved["variant"] == "edge-aware" and len(saved["views"]) == 2 + 3 + 8 + 2
+    # a goal set without masks.npz, and --seeds that are not numbers: one clear line each
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "goals.json").write_text((GOALS / "sawyer" / "goals.json").read_text())
+    rc, log = run("experiments.sawyer_eval", "--probe-segments", "--goals", str(bare), "--limit", "1")
+    assert rc == 2 and "no true masks (masks.npz)" in log and "Traceback" not in log, log
+    rc, log = run("experiments.sawyer_eval", "--seeds", "0,one")
+    assert rc == 2 and "--seeds '0,one': give comma-separated integers" in log and "Traceback" not in log, log
+
+
+def test_oracle_masks_build_a_one_block_goal(tmp_path):
+    import sawyer_sim as S
+    cfg = S.SawyerConfig(oracle_masks=True, nn_masks=False, embedder=False, iters=3, samples=100)
+    b = S.Builder(cfg, quiet=True)
+    goal = {"id": 0, "blocks": [data.Block("cube", [0.3, -0.2, -0.1], data.yaw_quat(0.2), [0.2, 0.4, 0.9])]}
+    b.world.reset(goal["blocks"])
+    b.world.camera()
+    true = b.world.camera_masks()
+    segs, masks = S.segment(b.world.camera(), b.seg, None, true)
+    assert (masks == true).all()  # the oracle's masks are MuJoCo's, untouched
+    r = b.build(goal, np.random.default_rng([0, 0]))
+    assert r["n_segments"] == 1 and r["success"], r
