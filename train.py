@@ -686,11 +686,12 @@ def train(cfg: TrainConfig) -> dict:
                                                speed=speed, step=st["step"], evals=st["evals"]))
     data.write_png(out / "grid.png", prediction_grid(model, pairs.batch(held_idx[:6], device)))
     data.write_png(out / "loss.png", loss_figure(st["history"], st["evals"]))
+    data.write_png(out / "probe.png", probe_figure(st["evals"]))
     export_weights(model, cfg, out / "model.pt")
     if cfg.export:
         export_weights(model, cfg, cfg.export)
         print(f"exported the best weights (step {best['step']}) as float16 to {cfg.export}")
-    print(f"wrote {out}/ckpt.pt, best.pt (step {best['step']}), model.pt (float16), config.json, metrics.json, grid.png, loss.png")
+    print(f"wrote {out}/ckpt.pt, best.pt (step {best['step']}), model.pt (float16), config.json, metrics.json, grid.png, loss.png, probe.png")
     print(report(metrics))
     return metrics
 
@@ -702,6 +703,17 @@ def loss_figure(history: list, evals: list) -> np.ndarray:
     return line_plot({"L_percept": (xs, [h["L_percept"] for h in history]),
                       "L_physics": (xs, [h["L_physics"] for h in history]),
                       "mse_I0": (ex, [e["mse_I0"] for e in evals]), "mse_I1": (ex, [e["mse_I1"] for e in evals])})
+
+
+def probe_figure(evals: list) -> np.ndarray:
+    """The probes over training: held_ratio (blue), match_held (red), match_all (green), linear y.
+
+    >>> probe_figure([dict(step=1, probe=dict(held_ratio=1.0, match_held=0.5, match_all=0.6))]).shape
+    (240, 480, 3)
+    """
+    ev = [e for e in evals if "probe" in e]
+    xs = [e["step"] for e in ev]
+    return line_plot({k: (xs, [e["probe"][k] for e in ev]) for k in ("held_ratio", "match_held", "match_all")}, log=False)
 
 
 def probe(cfg: TrainConfig) -> dict:
