@@ -576,6 +576,14 @@ def generate(cfg: DataConfig) -> None:
     out = Path(cfg.out)
     if (out / "config.json").exists():  # resume: the data is the stored one, in the stored shard size
         old = json.loads((out / "config.json").read_text())
+        if old.get("n") < cfg.n and all(old.get(k) == getattr(cfg, k) for k in _DEFINING if k != "n"):
+            # pair i depends on (seed, i) alone, so a dataset grows by adding pairs n_old .. n-1
+            last = shard_paths(dataclasses.replace(cfg, n=old["n"], shard=old["shard"]))[-1]
+            if old["n"] % old["shard"] and last.exists():
+                last.unlink()  # the partial last shard is remade at full size
+            print(f"growing {out} from {old['n']} to {cfg.n} pairs")
+            old["n"] = cfg.n
+            write_json(out / "config.json", old)
         if any(old.get(k) != getattr(cfg, k) for k in _DEFINING):
             raise UserError(f"{out} holds another dataset ({ {k: old.get(k) for k in _DEFINING} }); "
                             f"use another --out, or delete {out} to regenerate")
@@ -628,10 +636,11 @@ def load_dataset(folder) -> dict[str, np.ndarray]:
                         f"`python data.py --out {folder}` (or --tiny)")
     cfg = json.loads((folder / "config.json").read_text())
     paths = shard_paths(DataConfig(n=cfg["n"], shard=cfg["shard"], out=str(folder)))
-    missing = [p.name for p in paths if not p.exists()]
+    missing = [i for i, p in enumerate(paths) if not p.exists()]
     if missing:
-        raise UserError(f"{folder} is incomplete ({len(missing)} of {len(paths)} shards missing): "
-                        f"rerun `python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to finish it")
+        have = cfg["n"] - sum(min(cfg["shard"], cfg["n"] - i * cfg["shard"]) for i in missing)
+        raise UserError(f"{folder} holds {have} of its {cfg['n']} pairs ({len(missing)} of {len(paths)} shards missing): "
+                        f"resume it with `python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}`")
     parts = []
     for p in paths:
         try:
@@ -902,23 +911,27 @@ class Timers(dict):
 
     def __init__(self):
         super().__init__()
-        self.n = {}
+        self.n, self.cpu = {}, {}  # samples, and the process's CPU seconds (a busy machine inflates only the wall clock)
 
     @contextmanager
     def __call__(self, name: str, n: int = 0):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         yield
         self[name] = self.get(name, 0.0) + time.perf_counter() - t
+        self.cpu[name] = self.cpu.get(name, 0.0) + time.process_time() - c
         self.n[name] = self.n.get(name, 0) + n
 
     def clear(self):
         super().clear()
         self.n.clear()
+        self.cpu.clear()
 
-    def share(self) -> str:
-        total = sum(self.values()) or 1.0
+    def share(self, cpu: bool = False) -> str:
+        """Each part's share of the time (wall-clock, or CPU with ``cpu``) and its ms per sample."""
+        secs = self.cpu if cpu else self
+        total = sum(secs.values()) or 1.0
         return ", ".join(f"{k} {100 * v / total:.0f}%" + (f" ({1e3 * v / self.n[k]:.2f} ms/sample)" if self.n.get(k) else "")
-                         for k, v in sorted(self.items(), key=lambda kv: -kv[1]))
+                         for k, v in sorted(secs.items(), key=lambda kv: -kv[1]))
 
 
 def atomic_write(path, write_fn, suffix: str = "") -> None:

@@ -29,17 +29,19 @@ placed so far, D object size.  An action is 8 numbers (shape id, x, y, z, yaw, r
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-import numpy as np
-import torch
+os.environ.setdefault("LP_NUM_THREADS", "0")  # Mesa's software GL draws in the calling thread: no thread handoffs per frame
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
-import data  # sets MUJOCO_GL before mujoco is imported
+import data  # noqa: E402  (sets MUJOCO_GL before mujoco is imported)
 import mujoco  # noqa: E402
-import train
+import train  # noqa: E402
 from data import SHAPES, Block, UserError, World, scene_world
 from perceive import images, segments as to_segments  # the model's input forms
 

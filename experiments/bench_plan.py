@@ -6,7 +6,9 @@ the time goes.
 It builds the first --actions blocks of one goal with --method (Ours by default) and the CEM
 settings given, and prints one line
 
-    bench_plan METHOD SEARCH CEM IxM  A s/action  cpu B s/action  (render ..% (.. ms/sample), percept ..%, ...)
+    bench_plan METHOD SEARCH CEM IxM  A s/action  cpu B s/action  (K actions)
+      wall: render ..% (.. ms/sample), percept ..%, ...
+      cpu:  render ..% (.. ms/sample), percept ..%, ...
 
 from plan.py's timers (wall-clock; B is the process's CPU time, which a busy machine does not
 inflate).  A second line times line 6 alone (``plan.ActionRenderer`` on the same
@@ -51,9 +53,10 @@ def bench(cfg: BenchPlanConfig) -> dict:
     sec, cpu = (time.perf_counter() - t0) / len(steps), (time.process_time() - c0) / len(steps)
     iters, samples = (cfg.oracle_iters, cfg.oracle_samples) if oracle else (cfg.iters, cfg.samples)
     print(f"bench_plan {cfg.method} {getattr(cfg, 'search', 'cem')} CEM {iters}x{samples}  {sec:.2f} s/action  "
-          f"cpu {cpu:.2f} s/action  "
-          f"({len(steps)} actions; {plan.TIMERS.share()})", flush=True)
-    out = dict(seconds_per_action=sec, cpu_seconds_per_action=cpu, time_share=dict(plan.TIMERS), samples=dict(plan.TIMERS.n))
+          f"cpu {cpu:.2f} s/action  ({len(steps)} actions)\n  wall: {plan.TIMERS.share()}\n"
+          f"  cpu:  {plan.TIMERS.share(cpu=True)}", flush=True)
+    out = dict(seconds_per_action=sec, cpu_seconds_per_action=cpu, time_share=dict(plan.TIMERS),
+               cpu_share=dict(plan.TIMERS.cpu), samples=dict(plan.TIMERS.n))
     if renderer is not None and cfg.render_samples:
         A = plan.ActionDist(*plan.action_ranges(cfg)).sample(np.random.default_rng(1), cfg.render_samples)
         t0, c0 = time.perf_counter(), time.process_time()

@@ -1,6 +1,10 @@
 """experiments/closed_loop.py -- why a closed-loop build failed: the first step that went wrong.
 
     python -m experiments.closed_loop runs/plan/ours          # shares over every build of a plan.py run
+    python -m experiments.closed_loop runs/plan/ours runs/plan/ours-per-goal --diagnose runs/plan/diagnose/diagnose.json
+
+The second form prints one line per run, labelled with the search it ran (plan.py --search, read
+from the run's summary), and the teacher-forced shares of experiments/diagnose.py beside them.
 
 Algorithm 1 (Sec. 2.5) builds a goal one block at a time; each step's record names the goal object
 it was aimed at, g_t (line 14's g_m*).  A teacher-forced diagnosis (experiments/diagnose.py) only
@@ -119,12 +123,44 @@ def line(s: dict) -> str:
             + f"  |  builds with an out-of-order step {s['builds_with_order_error']}/{s['builds']}")
 
 
+def search_of(folder) -> str:
+    """The --search a plan.py run used (from its summary*.json; runs made before --search: cem)."""
+    for p in sorted(Path(folder).glob("summary*.json")):
+        return json.loads(p.read_text()).get("search", "cem")
+    return "cem"
+
+
+def teacher_forced_line(path) -> str:
+    """experiments/diagnose.py's shares (a diagnose.json) as one line."""
+    path = Path(path)
+    if not path.exists():
+        raise data.UserError(f"no {path}: run `python -m experiments.diagnose --out {path.parent}` first")
+    d = json.loads(path.read_text())
+    b = d["blame"]
+    return (f"teacher-forced --search {d.get('search', 'cem')} ({path}, {len(d['steps'])} steps): "
+            + "  ".join(f"{k} {100 * v:.0f}%" for k, v in b.items()))
+
+
+def report(folders, diagnose_paths=(), threshold: float = 0.2) -> list[str]:
+    """One closed-loop line per plan.py run folder (with its search), then the teacher-forced lines."""
+    out = [f"closed-loop --search {search_of(f)} ({f}): " + line(shares(load_records(f), threshold)) for f in folders]
+    return out + [teacher_forced_line(p) for p in diagnose_paths]
+
+
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0].startswith("-"):
-        raise data.UserError("usage: python -m experiments.closed_loop RUN_DIR [RUN_DIR ...] (plan.py --out folders)")
-    for folder in argv:
-        print(f"{folder}: " + line(shares(load_records(folder))))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    diag = []
+    while "--diagnose" in argv:
+        i = argv.index("--diagnose")
+        if i + 1 >= len(argv):
+            raise data.UserError("--diagnose needs a path to a diagnose.json (experiments/diagnose.py's output)")
+        diag.append(argv.pop(i + 1))
+        argv.pop(i)
+    if not argv or any(a.startswith("-") for a in argv):
+        raise data.UserError("usage: python -m experiments.closed_loop RUN_DIR [RUN_DIR ...] [--diagnose DIAGNOSE_JSON] "
+                             "(plan.py --out folders)")
+    for text in report(argv, diag):
+        print(text)
 
 
 if __name__ == "__main__":

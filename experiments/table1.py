@@ -2,21 +2,29 @@
 planning method on the goal towers, built with plan.py's Algorithm 1.
 
     python -m experiments.table1 --goals goals --limit 10 --table-methods ours   # Ours on the 60 goals of the README
+    python -m experiments.table1 --paper --limit 10 --table-methods nophysics,ours,ours:per-goal,ours:restarts
 
-Every method of --table-methods runs ``plan.run`` on each tower set (per-goal results under
-runs/plan/METHOD/), and one markdown table (the paper's row, ours, then per set) is printed and
-written to --table-out with a json of its cells and config beside it.  The default goes under
-runs/; ``--table-out results/table1.md`` refreshes the committed table.  The bare command runs
-No physics and Ours on 3 goals per set (about 5 minutes on 2 cores).
+Every entry of --table-methods, METHOD or METHOD:SEARCH (plan.py's --search for that row), runs
+``plan.run`` on each tower set (per-goal results under runs/plan/METHOD or runs/plan/METHOD-SEARCH),
+and one markdown table is printed and written to --table-out, with a json of its cells and config
+and the accuracy-vs-threshold plot (TABLE_accuracy.png) beside it.  One row per entry: successes
+per set, seconds per action, and the closed-loop first errors of its failed builds
+(experiments/closed_loop.py).  ``savp`` in --table-methods adds the column that
+``python -m experiments.savp --table`` built (read from --savp-dir; experiments/savp.py).  The
+default goes under runs/; ``--table-out results/table1.md`` refreshes the committed table.  The
+bare command runs No physics and Ours on 3 goals per set (about 5 minutes on 2 cores).
 """
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import data
 import plan
+import train
 from data import UserError
+from experiments import closed_loop
 from plan import run
 
 TABLE_NAMES = {"nophysics": "No physics", "ours": "Ours", "oracle-pixels": "Oracle (pixels)",
@@ -38,13 +46,53 @@ class Table1Config(plan.PlanConfig):
     "where the markdown table goes (its json beside it); --table-out results/table1.md refreshes the committed one"
     table_sets: str = ""
     "sets, comma-separated names (empty = the six tower sets of Table 1 found under --goals)"
+    savp_dir: str = "runs/savp/table"
+    "where `python -m experiments.savp --table` wrote its builds (the savp row, when --table-methods names savp)"
+
+
+def entries(cfg: Table1Config) -> list[tuple[str, str, str]]:
+    """--table-methods as (method, search, folder name) per row; METHOD alone runs --search.
+
+    >>> entries(Table1Config(table_methods="ours,ours:per-goal"))
+    [('ours', 'cem', 'ours'), ('ours', 'per-goal', 'ours-per-goal')]
+    """
+    out = []
+    for tok in (t.strip() for t in cfg.table_methods.split(",") if t.strip()):
+        m, _, search = tok.partition(":")
+        if m == "savp":
+            out.append(("savp", "", "savp"))
+            continue
+        plan.check_method(m)
+        if search and search not in plan.SEARCHES:
+            raise UserError(f"--table-methods {tok}: unknown search {search!r}: use one of {', '.join(plan.SEARCHES)}")
+        out.append((m, search or cfg.search, f"{m}-{search}" if search else m))
+    return out
+
+
+def row_name(m: str, search: str, explicit: bool) -> str:
+    return "SAVP (stand-in)" if m == "savp" else TABLE_NAMES[m] + (f", {search}" if explicit else "")
+
+
+def records(folder: Path, set_dir: Path, goals: list[dict]) -> list[dict]:
+    """The build records (plan.py's SET/ID.json) of exactly these goals."""
+    paths = [folder / set_dir.name / f"{g['id']}.json" for g in goals]
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        raise UserError(f"no build record {missing[0]}" + (" (run `python -m experiments.savp --table` with the "
+                                                           "same --goals and --limit first)" if "savp" in str(folder) else ""))
+    return [json.loads(p.read_text()) for p in paths]
+
+
+def accuracy_plot(curves: dict[str, list]) -> "np.ndarray":
+    """Accuracy (0-1) against the threshold, one line per row, thresholds evenly spaced (plan.THRESHOLDS)."""
+    return train.line_plot({k: (list(range(len(c))), [a for _, a in c]) for k, c in curves.items()}, log=False)
 
 
 def table(cfg: Table1Config, path: str = "") -> str:
-    """Table 1: every method of --table-methods over the tower sets; one markdown row (written to
-    ``path``, default --table-out)."""
+    """Table 1: every entry of --table-methods over the tower sets; one markdown row each (written
+    to ``path``, default --table-out).  Returns the first row."""
     path = path or cfg.table_out
-    methods = [m.strip() for m in cfg.table_methods.split(",") if m.strip()]
+    rows_in = entries(cfg)
     all_sets = data.goal_sets(cfg.goals)
     if cfg.table_sets:
         names = [s.strip() for s in cfg.table_sets.split(",") if s.strip()]
@@ -54,35 +102,46 @@ def table(cfg: Table1Config, path: str = "") -> str:
                             f"(there: {', '.join(s.name for s in all_sets)})")
     else:
         sets = [s for s in all_sets if s.name in TABLE1_SETS] or all_sets  # the paper's six tower sets
-    cells, per_set = {}, {}
-    for m in methods:
-        acc = []
+    goals = {s: data.load_goals(s)[cfg.first: cfg.first + cfg.limit if cfg.limit else None] for s in sets}
+    explicit = [":" in t for t in cfg.table_methods.split(",") if t.strip()]
+    cells = {}
+    for (m, search, name), ex in zip(rows_in, explicit):
+        folder = Path(cfg.savp_dir) if m == "savp" else Path(f"{cfg.out or 'runs/plan'}/{name}")
+        recs = []
         for s in sets:
-            summ = run(replace(cfg, goals=str(s), out=f"{cfg.out or 'runs/plan'}/{m}"), m,
-                       quiet=True, summary_name=f"summary_{s.name}.json")
-            acc += summ["per_set"][s.name]
-            per_set[(m, s.name)] = summ
-            print(f"table  {m:15s} {s.name:15s} {summ['n_success']}/{summ['n']}  "
-                  f"{summ['seconds_per_action']:.2f} s/action", flush=True)
-        cells[m] = (sum(acc), len(acc))
-    head = "| | " + " | ".join(TABLE_NAMES[m] for m in methods) + " |"
-    rule = "|---|" + "---|" * len(methods)
-    paper = "| paper | " + " | ".join(str(PAPER_TABLE1[m]) for m in methods) + " |"
-    label = (f"this code (CEM {cfg.iters}x{cfg.samples}, oracles {cfg.oracle_iters}x{cfg.oracle_samples}, "
-             f"{'all' if not cfg.limit else cfg.limit} goals/set of {', '.join(s.name for s in sets)})")
-    row = f"| {label} | " + " | ".join(f"{100 * k / max(n, 1):.0f} ({k}/{n})" for k, n in cells.values()) + " |"
-    lines = [head, rule, paper, row, "", "Per set (successes/goals):", "",
-             "| set | " + " | ".join(TABLE_NAMES[m] for m in methods) + " |", rule]
-    for s in sets:
-        lines.append(f"| {s.name} | " + " | ".join(f"{per_set[(m, s.name)]['n_success']}/{per_set[(m, s.name)]['n']}"
-                                                  for m in methods) + " |")
+            if m != "savp":
+                summ = run(replace(cfg, goals=str(s), out=str(folder), search=search), m,
+                           quiet=True, summary_name=f"summary_{s.name}.json")
+                print(f"table  {name:24s} {s.name:15s} {summ['n_success']}/{summ['n']}  "
+                      f"{summ['seconds_per_action']:.2f} s/action", flush=True)
+            recs += records(folder, s, goals[s])
+        n_act = sum(len(r["actions"]) for r in recs)
+        cells[name] = dict(label=row_name(m, search, ex), folder=str(folder), search=search,
+                           per_set={s.name: [r["success"] for r in recs if r["set"] == s.name] for s in sets},
+                           seconds_per_action=sum(r["seconds"] for r in recs) / max(n_act, 1),
+                           closed_loop=closed_loop.shares(recs, cfg.threshold), curve=plan.accuracy_curve(recs))
+    budget = (f"--search {cfg.search} unless named, CEM {cfg.iters}x{cfg.samples}, oracles {cfg.oracle_iters}x"
+              f"{cfg.oracle_samples}, --action-range {cfg.action_range}, "
+              f"{'all' if not cfg.limit else cfg.limit} goals/set from goal {cfg.first}")
+    head = ("| | paper | all | " + " | ".join(s.name for s in sets)
+            + " | s/action | closed-loop first error of the failed builds |")
+    rule = "|---|---|---|" + "---|" * len(sets) + "---|---|"
+    lines = [f"Table 1 ({budget})", "", head, rule]
+    for (m, *_), c in zip(rows_in, cells.values()):
+        ok = [x for v in c["per_set"].values() for x in v]
+        fe = c["closed_loop"]["first_error"]
+        lines.append(f"| {c['label']} | {PAPER_TABLE1[m]}% | {100 * sum(ok) / max(len(ok), 1):.0f}% ({sum(ok)}/{len(ok)}) | "
+                     + " | ".join(f"{sum(v)}/{len(v)}" for v in c["per_set"].values())
+                     + f" | {c['seconds_per_action']:.2f} | " + (", ".join(f"{k} {n}" for k, n in fe.items() if n) or "none")
+                     + f" (builds with an out-of-order step: {c['closed_loop']['builds_with_order_error']}) |")
     text = "\n".join(lines) + "\n"
     data.atomic_write(path, lambda p: Path(p).write_text(text))
-    data.write_json(Path(path).with_suffix(".json"), dict(rows={f"{m}/{s.name}": [per_set[(m, s.name)]["n_success"],
-                    per_set[(m, s.name)]["n"]] for m in methods for s in sets}, config=asdict(cfg)))
+    data.write_json(Path(path).with_suffix(".json"), dict(rows=cells, config=asdict(cfg)))
+    png = Path(path).with_name(Path(path).stem + "_accuracy.png")
+    data.write_png(png, accuracy_plot({c["label"]: c["curve"] for c in cells.values()}))
     print(text)
-    print(f"wrote {path}")
-    return row
+    print(f"wrote {path}, its json and {png} (accuracy at thresholds {', '.join(f'{t:g}' for t in plan.THRESHOLDS)})")
+    return lines[4]
 
 
 def parse(argv=None) -> Table1Config:
@@ -93,8 +152,7 @@ def parse(argv=None) -> Table1Config:
     """
     cfg = data.cli(Table1Config, plan.PRESETS, argv, description=__doc__.split("\n")[0])
     plan.check_config(cfg)
-    for m in cfg.table_methods.split(","):
-        plan.check_method(m.strip())
+    entries(cfg)
     return cfg
 
 

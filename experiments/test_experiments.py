@@ -50,14 +50,20 @@ def test_goal_file_with_unknown_shape_is_refused(tmp_path):
 def test_table1_with_the_object_oracle_on_one_goal(tmp_path, capsys):
     out = tmp_path / "t.md"
     row = table1.table(table1.parse(["--goals", str(GOALS / "air-cube"), "--limit", "1", "--table-methods",
-                                     "oracle-objects", "--oracle-iters", "2", "--oracle-samples", "20",
-                                     "--out", str(tmp_path / "plan"), "--table-out", str(out)]))
-    text = out.read_text()
-    assert text.splitlines()[2] == "| paper | 92 |" and row in text and "| air-cube | 1/1 |" in text, text
+                                     "oracle-objects,oracle-objects:restarts", "--oracle-iters", "2",
+                                     "--oracle-samples", "20", "--out", str(tmp_path / "plan"), "--table-out", str(out)]))
+    lines = out.read_text().splitlines()
+    assert lines[2].startswith("| | paper | all | air-cube | s/action |"), lines
+    assert row == lines[4] and row.startswith("| Oracle (objects) | 92% | 100% (1/1) | 1/1 | "), lines
+    assert lines[5].startswith("| Oracle (objects), restarts | 92% | ") and "out-of-order step: 0" in lines[5], lines
     assert (tmp_path / "plan/oracle-objects/summary_air-cube.json").exists()
-    assert capsys.readouterr().out.strip().splitlines()[-1] == f"wrote {out}"
+    assert json.loads((tmp_path / "plan/oracle-objects-restarts/summary_air-cube.json").read_text())["search"] == "restarts"
+    assert (tmp_path / "t_accuracy.png").exists() and (tmp_path / "t.json").exists()
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith(f"wrote {out}")
     with pytest.raises(data.UserError, match="unknown method 'magic'"):
         table1.parse(["--table-methods", "ours,magic"])
+    with pytest.raises(data.UserError, match="unknown search 'beam'"):
+        table1.parse(["--table-methods", "ours:beam"])
 
 
 def test_diagnose_with_the_shipped_model_blames_neither_perception_nor_physics(tmp_path):
@@ -159,3 +165,20 @@ def test_oracle_masks_build_a_one_block_goal(tmp_path):
     assert (masks == true).all()  # the oracle's masks are MuJoCo's, untouched
     r = b.build(goal, np.random.default_rng([0, 0]))
     assert r["n_segments"] == 1 and r["success"], r
+
+
+def test_closed_loop_report_names_each_search_beside_the_teacher_forced_shares(tmp_path):
+    from experiments import closed_loop
+    goal = [data.Block("cube", [0, 0, -0.1], rgb=[1, 0, 0]), data.Block("cube", [0, 0, 0.7], rgb=[0, 0, 1])]
+    built = [data.Block("cube", [0, 0, -0.1], rgb=[0, 0, 1]), data.Block("cube", [0, 0, 0.7], rgb=[1, 0, 0])]
+    rec = dict(set="s", id=0, success=False, goal=[b.to_json() for b in goal], built=[b.to_json() for b in built],
+               actions=[dict(goal_object=1), dict(goal_object=0)])  # the upper block first
+    (tmp_path / "run/s").mkdir(parents=True)
+    (tmp_path / "run/s/0.json").write_text(json.dumps(rec))
+    (tmp_path / "run/summary_s.json").write_text(json.dumps(dict(search="per-goal")))
+    (tmp_path / "diagnose.json").write_text(json.dumps(dict(search="cem", steps=[{}] * 4, blame=dict(perception=0.25))))
+    lines = closed_loop.report([tmp_path / "run"], [tmp_path / "diagnose.json"])
+    assert lines[0].startswith("closed-loop --search per-goal (") and "order 1 (100%)" in lines[0], lines
+    assert lines[1].startswith("teacher-forced --search cem (") and "4 steps): perception 25%" in lines[1], lines
+    with pytest.raises(data.UserError, match="no .*diagnose.json: run `python -m experiments.diagnose"):
+        closed_loop.main([str(tmp_path / "run"), "--diagnose", str(tmp_path / "none/diagnose.json")])
