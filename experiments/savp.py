@@ -54,8 +54,8 @@ KIND = "savp-unet"  # marks our checkpoints, so that an O2P2 checkpoint is refus
 TRAIN_COMMAND = "python -m experiments.savp --export results/savp_unet.pt"  # trains the weights --weights loads
 TABLE1_SETS = ("bridge", "double-bridge", "pyramid", "spike", "stacked", "three-shapes")  # as plan.py's Table 1
 PAPER_SAVP = 24  # Table 1 of the paper, %
-PLAN_FIELDS = ("goals", "limit", "iters", "samples", "elite_frac", "shape_floor", "settle_steps", "threshold", "seed",
-               "device", "threads")  # the flags shared with plan.PlanConfig, same names and meaning
+PLAN_FIELDS = ("goals", "limit", "first", "iters", "samples", "elite_frac", "search", "restarts", "action_range",
+               "shape_floor", "settle_steps", "threshold", "seed", "device", "threads")  # shared with plan.PlanConfig
 
 
 @dataclass
@@ -109,14 +109,22 @@ class SavpConfig:
     "sets for --table, comma-separated names (empty = the six tower sets of Table 1)"
     limit: int = 0
     "build at most this many goals per set (0 = all)"
+    first: int = 0
+    "skip the first this many goals of each set (plan.py's --first)"
     figure_goals: int = 1
-    "--figure: rows per set (its first goals), one first action each"
+    "--figure: rows per set (its goals from --first on), one first action each"
     iters: int = 3
     "CEM iterations per action (plan.py's --iters; paper 5)"
     samples: int = 300
     "M, action samples per CEM iteration (plan.py's --samples; paper 1000)"
     elite_frac: float = 0.1
     "fraction of the samples the next iteration's distribution is fitted to"
+    search: str = "cem"
+    "lines 4-5, plan.py's --search: cem | per-goal | restarts (per-goal is one CEM: every goal copy is the same image)"
+    restarts: int = 2
+    "independent CEMs of --search restarts"
+    action_range: str = "goals"
+    "the box actions are drawn from, plan.py's --action-range: goals | train"
     shape_floor: float = 0.02
     "CEM: no shape's probability drops below this"
     settle_steps: int = 1000
@@ -469,7 +477,7 @@ def table_column(cfg: SavpConfig) -> dict:
     sets = tower_sets(cfg)
     out = Path(cfg.out) / "table"
     pcfg = plan_config(cfg, str(out))
-    goals = {s: data.load_goals(s)[: cfg.limit or None] for s in sets}
+    goals = {s: data.load_goals(s)[cfg.first: cfg.first + cfg.limit if cfg.limit else None] for s in sets}
     prog = data.Progress(sum(len(g["blocks"]) for gs in goals.values() for g in gs), unit="actions", every=5.0, name="plan")
     renderer, results, done, rows = plan.ActionRenderer(), [], 0, []
     plan.TIMERS.clear()
@@ -486,14 +494,16 @@ def table_column(cfg: SavpConfig) -> dict:
     n_actions = sum(len(r["actions"]) for r in results)
     sec = sum(r["seconds"] for r in results) / max(n_actions, 1)
     summary = dict(method="savp", weights=cfg.weights, goals=cfg.goals, accuracy=n_ok / max(n, 1), n_success=n_ok, n=n,
-                   seconds_per_action=sec, cem=dict(iters=cfg.iters, samples=cfg.samples, elite_frac=cfg.elite_frac),
+                   seconds_per_action=sec, search=dict(kind=cfg.search, iters=cfg.iters, samples=cfg.samples,
+                                                       elite_frac=cfg.elite_frac, action_range=cfg.action_range),
                    time_share={k: round(v, 3) for k, v in plan.TIMERS.items()},
                    accuracy_vs_threshold=plan.accuracy_curve(results),
                    per_set={name: [r["success"] for r in results if r["set"] == name] for name, *_ in rows},
                    config=asdict(cfg))
     data.write_json(out / "summary.json", summary)
-    label = (f"this code (U-Net stand-in {cfg.weights}, CEM {cfg.iters}x{cfg.samples}, "
-             f"{'all' if not cfg.limit else cfg.limit} goals/set of {', '.join(name for name, *_ in rows)})")
+    label = (f"this code (U-Net stand-in {cfg.weights}, --search {cfg.search} {cfg.iters}x{cfg.samples}, --action-range "
+             f"{cfg.action_range}, {'all' if not cfg.limit else cfg.limit} goals/set from goal {cfg.first} of "
+             f"{', '.join(name for name, *_ in rows)})")
     lines = ["| | SAVP (stand-in: deterministic U-Net) |", "|---|---|", f"| paper | {PAPER_SAVP} |",
              f"| {label} | {100 * n_ok / max(n, 1):.0f} ({n_ok}/{n}) |", "",
              "Per set (successes/goals) and seconds per action:", "", "| set | savp | s/action |", "|---|---|---|"]
@@ -527,8 +537,9 @@ def figure(cfg: SavpConfig) -> Path:
     pcfg = plan_config(cfg, cfg.out)
     renderer, rows = plan.ActionRenderer(), []
     for s in tower_sets(cfg):
-        for j, goal in enumerate(data.load_goals(s)[: cfg.figure_goals]):
-            ep = PixelEpisode("savp", goal, pcfg, np.random.default_rng([cfg.seed, j]), predictor, renderer)
+        for j, goal in enumerate(data.load_goals(s)[cfg.first: cfg.first + cfg.figure_goals]):
+            rng = np.random.default_rng([cfg.seed, cfg.first + j])  # as plan.build_set plans this goal
+            ep = PixelEpisode("savp", goal, pcfg, rng, predictor, renderer)
             r = first_action(ep, predictor)
             built = ep.placed[-1]
             ok = any(b.shape == built.shape and plan.block_error(b, built) < cfg.threshold for b in goal["blocks"])
