@@ -1,7 +1,7 @@
 """experiments/savp.py -- Table 1's black-box column: an object-agnostic pixel predictor planned with
 the same Algorithm 1 and CEM (O2P2, Janner et al. ICLR 2019, Sec. 4.2, the SAVP row of Table 1).
 
-    python -m experiments.savp --tiny --data data/tiny             # a tiny predictor in ~1 min -> runs/savp_tiny/
+    python -m experiments.savp --tiny                              # on data/tiny (python data.py --tiny), 1 min -> runs/savp_tiny/
     python -m experiments.savp --export results/savp_unet.pt       # the shipped stand-in: 55 min on 2 cores -> runs/savp/
     python -m experiments.savp --table --goals goals --limit 10    # its Table 1 column -> runs/savp/table1_savp.md
     python -m experiments.savp --figure --goals goals              # goal | predicted | MuJoCo -> runs/savp/fig_savp.png
@@ -16,7 +16,7 @@ segments, masks or objects (README, "Differences from the paper"):
     L      = L2(I1_hat, I1) + L_VGG(I1_hat, I1)      train.image_losses, as L_physics of Sec. 2.4
 
 Planning (Sec. 4.2: "the cost function of samples is evaluated directly on pixels; the sampling-based
-planning routine is otherwise the same") runs plan.algorithm1 with the same CEM and budget as ours:
+planning routine is otherwise the same") runs plan.algorithm1 with the same search and budget as ours:
 
     line 6      I0_m = the current scene image with a_m's block pasted in at its pose (plan.ActionRenderer)
     lines 3, 7  nothing to concatenate: the placed blocks are already in I0_m
@@ -29,7 +29,6 @@ Letters in shape comments: B images in a batch, M action samples, N goal blocks,
 """
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -158,7 +157,7 @@ def block(c_in: int, c_out: int) -> nn.Sequential:
 
 
 class UNet(nn.Module):
-    """f_pixels: I0 (B, 3, 64, 64) -> I1_hat (B, 3, 64, 64) in (0, 1); deterministic.
+    """f_pixels: I0 (B, 3, 64, 64) in [0, 1] -> I1_hat (B, 3, 64, 64) in [0, 1]; deterministic.
 
     Encoder: at level l (64 / 2^l pixels) two 3x3 convs with width * 2^l channels, then 2x2 max pool.
     Decoder: nearest 2x upsampling, a 3x3 conv to the level's channels, concatenation with the
