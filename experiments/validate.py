@@ -5,7 +5,7 @@
 The validation goals are goals 10-29 of the pyramid, stacked and three-shapes sets (60 goals);
 Table 1 uses goals 0-9 of those sets and all of bridge, double-bridge and spike, so choosing a model
 here leaves Table 1 for the final report.  Each checkpoint builds them with Ours (Algorithm 1,
-Sec. 2.5) at plan.py's default search (CEM 3 x 300), and one line is printed per checkpoint:
+Sec. 2.5) with one CEM of 3 x 300 over the goals' action range, and one line is printed per checkpoint:
 
     validation CKPT  built n/60  pyramid a/20  stacked b/20  three-shapes c/20  order-error builds k/60  s/action t
 
@@ -66,7 +66,7 @@ def validate(cfg: ValidateConfig, checkpoint: str) -> dict:
     out = Path(cfg.out) / name
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
-                   threads=cfg.threads, seed=cfg.seed)
+                   threads=cfg.threads, seed=cfg.seed, search="cem", action_range="goals")  # fixed, so candidates compare
     summary = plan.run(pcfg, quiet=True)
     s = closed_loop.shares(closed_loop.load_records(out))
     res = dict(checkpoint=checkpoint, built=summary["n_success"], n=summary["n"],
