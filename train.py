@@ -505,13 +505,17 @@ def clip_per_module(model: O2P2, max_norm: float) -> dict:
 
 def latent_loss(model: O2P2, O_bar: torch.Tensor, S1: torch.Tensor, M1: torch.Tensor) -> torch.Tensor:
     """Not in the paper (``--latent-weight``): pull the held block's o_bar_0 toward where perception
-    puts it after it settles, ||o_bar_0 - sg(f_percept(s1_0))||^2 / D, over pairs where it is visible in I1.
-    Only f_physics gets its gradient (O_bar is computed from O.detach(); the target is stopped)."""
+    puts it after it settles, p_0 = sg(f_percept(s1_0)), over the pairs where it is visible in I1:
+
+        L_latent = sum_b ||o_bar_0 - p_0||^2 / sum_b ||p_0||^2      (a relative error: 1 for o_bar_0 = 0)
+
+    normalised so that ``--latent-weight`` means the same whatever the scale of the object vectors
+    (the shipped model's are ~95 per entry).  Only f_physics gets its gradient (O_bar is computed
+    from O.detach(); the target is stopped)."""
     with torch.no_grad():
         p_0 = model.percept(S1[:, :1]).float()[:, 0]  # (B, D): sg(f_percept(s1_0))
-    seen = M1[:, 0].flatten(1).any(-1)  # (B,): the held block is visible in I1
-    d2 = ((O_bar[:, 0].float() - p_0) ** 2).mean(-1)  # (B,) = ||o_bar_0 - p_0||^2 / D
-    return (d2 * seen).sum() / seen.sum().clamp(min=1)
+    seen = M1[:, 0].flatten(1).any(-1).float()[:, None]  # (B, 1): the held block is visible in I1
+    return (((O_bar[:, 0].float() - p_0) ** 2) * seen).sum() / ((p_0 ** 2) * seen).sum().clamp(min=1e-6)
 
 
 def train_step(model: O2P2, opt, b: dict, vgg, sigma2: float, cfg: TrainConfig, device, precision: str) -> dict:
