@@ -62,7 +62,8 @@ def validation_goals(cfg: ValidateConfig) -> Path:
 
 
 def validate(cfg: ValidateConfig, checkpoint: str) -> dict:
-    name = Path(checkpoint).stem
+    c = Path(checkpoint)
+    name = f"{c.parent.parent.name}_{c.stem}" if c.parent.name == "snapshots" else c.stem  # RUN_stepN_Mmin
     out = Path(cfg.out) / name
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
