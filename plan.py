@@ -794,11 +794,13 @@ def frame(img: np.ndarray, ok: bool) -> np.ndarray:
 
 
 def build_set(set_dir: Path, goals: list[dict], method: str, cfg: PlanConfig, learned, renderer, out: Path,
-              prog=None, done=0):
-    """Build the goals of one set; writes out/SET/ID.json and out/SET.png.  Returns the results."""
+              prog=None, done=0, episode=None):
+    """Build the goals of one set; writes out/SET/ID.json and out/SET.png.  Returns the results.
+    ``episode`` makes each build (default ``Episode``; experiments/savp.py passes its pixel planner)."""
+    episode = episode or Episode
     results, pics = [], []
     for j, goal in enumerate(goals):
-        ep = Episode(method, goal, cfg, np.random.default_rng([cfg.seed, cfg.first + j]), learned, renderer)
+        ep = episode(method, goal, cfg, np.random.default_rng([cfg.seed, cfg.first + j]), learned, renderer)
         t0 = time.perf_counter()
 
         def tick(step):

@@ -32,7 +32,6 @@ from __future__ import annotations
 import math
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -433,17 +432,6 @@ class PixelEpisode(plan.Episode):
         return self.learned(O_m[:, 0].view(-1, 3, data.IMG, data.IMG)).flatten(1)
 
 
-@contextmanager
-def pixel_episodes():
-    """plan.build_set makes its episodes with plan.Episode; for the savp column it makes
-    PixelEpisodes, so that the build, its records and its pictures are plan.py's own."""
-    saved, plan.Episode = plan.Episode, PixelEpisode
-    try:
-        yield
-    finally:
-        plan.Episode = saved
-
-
 def plan_config(cfg: SavpConfig, out: str) -> plan.PlanConfig:
     """plan.py's config with our search and budget flags (the action ranges are plan.py's defaults)."""
     return replace(plan.PlanConfig(), out=out, **{k: getattr(cfg, k) for k in PLAN_FIELDS})
@@ -480,14 +468,13 @@ def table_column(cfg: SavpConfig) -> dict:
     prog = data.Progress(sum(len(g["blocks"]) for gs in goals.values() for g in gs), unit="actions", every=5.0, name="plan")
     renderer, results, done, rows = plan.ActionRenderer(), [], 0, []
     plan.TIMERS.clear()
-    with pixel_episodes():
-        for s in sets:
-            res, done = plan.build_set(s, goals[s], "savp", pcfg, predictor, renderer, out, prog, done)
-            results += res
-            k, n, n_act = sum(r["success"] for r in res), len(res), sum(len(r["actions"]) for r in res)
-            sec = sum(r["seconds"] for r in res) / max(n_act, 1)
-            rows.append((s.name, k, n, sec))
-            print(f"table  {'savp':15s} {s.name:15s} {k}/{n}  {sec:.2f} s/action", flush=True)
+    for s in sets:
+        res, done = plan.build_set(s, goals[s], "savp", pcfg, predictor, renderer, out, prog, done, episode=PixelEpisode)
+        results += res
+        k, n, n_act = sum(r["success"] for r in res), len(res), sum(len(r["actions"]) for r in res)
+        sec = sum(r["seconds"] for r in res) / max(n_act, 1)
+        rows.append((s.name, k, n, sec))
+        print(f"table  {'savp':15s} {s.name:15s} {k}/{n}  {sec:.2f} s/action", flush=True)
     renderer.close()
     n_ok, n = sum(r["success"] for r in results), len(results)
     n_actions = sum(len(r["actions"]) for r in results)
