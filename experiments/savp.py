@@ -43,6 +43,7 @@ import data
 import plan
 import train
 from data import UserError
+from experiments.common import tower_sets
 from perceive import images
 
 MODES = ("train", "table", "figure")
@@ -50,7 +51,6 @@ MODE_FLAGS = {"--train": "train", "--table": "table", "--figure": "figure"}
 MODEL_FIELDS = ("width", "levels")  # what a checkpoint must match
 KIND = "savp-unet"  # marks our checkpoints, so that an O2P2 checkpoint is refused by name
 TRAIN_COMMAND = "python -m experiments.savp --export results/savp_unet.pt"  # trains the weights --weights loads
-TABLE1_SETS = ("bridge", "double-bridge", "pyramid", "spike", "stacked", "three-shapes")  # as plan.py's Table 1
 PAPER_SAVP = 24  # Table 1 of the paper, %
 PLAN_FIELDS = ("goals", "limit", "first", "iters", "samples", "elite_frac", "search", "restarts", "action_range",
                "shape_floor", "settle_steps", "threshold", "seed", "device", "threads")  # shared with plan.PlanConfig
@@ -437,18 +437,6 @@ def plan_config(cfg: SavpConfig, out: str) -> plan.PlanConfig:
     return replace(plan.PlanConfig(), out=out, **{k: getattr(cfg, k) for k in PLAN_FIELDS})
 
 
-def tower_sets(cfg: SavpConfig) -> list[Path]:
-    all_sets = data.goal_sets(cfg.goals)
-    if cfg.table_sets:
-        names = [s.strip() for s in cfg.table_sets.split(",") if s.strip()]
-        sets = [s for s in all_sets if s.name in names]
-        if len(sets) != len(names):
-            raise UserError(f"--table-sets {cfg.table_sets}: not all found under {cfg.goals} "
-                            f"(there: {', '.join(s.name for s in all_sets)})")
-        return sets
-    return [s for s in all_sets if s.name in TABLE1_SETS] or all_sets
-
-
 def setup_planning(cfg: SavpConfig) -> Pixels:
     """The trained predictor (or the error that names its training command), before anything slow."""
     torch.set_num_threads(cfg.threads)
@@ -461,7 +449,7 @@ def table_column(cfg: SavpConfig) -> dict:
     plan.score_build.  Prints one line per set as plan.py's Table 1 does; writes OUT/table/SET/ID.json,
     OUT/table/SET.png, OUT/table/summary.json and OUT/table1_savp.md."""
     predictor = setup_planning(cfg)
-    sets = tower_sets(cfg)
+    sets = tower_sets(cfg.goals, cfg.table_sets)
     out = Path(cfg.out) / "table"
     pcfg = plan_config(cfg, str(out))
     goals = {s: data.load_goals(s)[cfg.first: cfg.first + cfg.limit if cfg.limit else None] for s in sets}
@@ -522,7 +510,7 @@ def figure(cfg: SavpConfig) -> Path:
     predictor = setup_planning(cfg)
     pcfg = plan_config(cfg, cfg.out)
     renderer, rows = plan.ActionRenderer(), []
-    for s in tower_sets(cfg):
+    for s in tower_sets(cfg.goals, cfg.table_sets):
         for j, goal in enumerate(data.load_goals(s)[cfg.first: cfg.first + cfg.figure_goals]):
             rng = np.random.default_rng([cfg.seed, cfg.first + j])  # as plan.build_set plans this goal
             ep = PixelEpisode("savp", goal, pcfg, rng, predictor, renderer)

@@ -25,11 +25,11 @@ import plan
 import train
 from data import UserError
 from experiments import closed_loop
+from experiments.common import tower_sets
 from plan import run
 
 TABLE_NAMES = {"nophysics": "No physics", "ours": "Ours", "oracle-pixels": "Oracle (pixels)",
                "oracle-objects": "Oracle (objects)"}
-TABLE1_SETS = ("bridge", "double-bridge", "pyramid", "spike", "stacked", "three-shapes")  # not air-*, not sawyer
 PAPER_TABLE1 = {"nophysics": 0, "savp": 24, "ours": 76, "oracle-pixels": 71, "oracle-objects": 92}
 
 
@@ -93,15 +93,7 @@ def table(cfg: Table1Config, path: str = "") -> str:
     to ``path``, default --table-out).  Returns the first row."""
     path = path or cfg.table_out
     rows_in = entries(cfg)
-    all_sets = data.goal_sets(cfg.goals)
-    if cfg.table_sets:
-        names = [s.strip() for s in cfg.table_sets.split(",") if s.strip()]
-        sets = [s for s in all_sets if s.name in names]
-        if len(sets) != len(names):
-            raise UserError(f"--table-sets {cfg.table_sets}: not all found under {cfg.goals} "
-                            f"(there: {', '.join(s.name for s in all_sets)})")
-    else:
-        sets = [s for s in all_sets if s.name in TABLE1_SETS] or all_sets  # the paper's six tower sets
+    sets = tower_sets(cfg.goals, cfg.table_sets)  # the paper's six tower sets, unless named
     goals = {s: data.load_goals(s)[cfg.first: cfg.first + cfg.limit if cfg.limit else None] for s in sets}
     explicit = [":" in t for t in cfg.table_methods.split(",") if t.strip()]
     cells = {}
