@@ -134,8 +134,11 @@ def test_generation_resumes_and_rejects_bad_input(tmp_path):
 
     rc, log = run("data.py", "--n", "0", "--out", str(tmp_path / "e"))
     assert rc == 2 and "--n must be a positive" in log and "Traceback" not in log
-    rc, log = run("data.py", "--n", "6", "--shard", "2", "--out", str(out))
+    rc, log = run("data.py", "--n", "4", "--seed", "5", "--shard", "2", "--out", str(out))
     assert rc == 2 and "holds another dataset" in log and "Traceback" not in log
+    rc, log = run("data.py", "--n", "6", "--shard", "2", "--workers", "1", "--out", str(out))  # a dataset grows
+    assert rc == 0 and "growing" in log and "resuming: 4 of 6" in log, log
+    assert (out / "shard_00000.npz").read_bytes() == first and len(data.load_dataset(out)["I0"]) == 6
     (out / "shard_00001.npz").write_bytes(b"not a zip")
     with pytest.raises(data.UserError, match="corrupt shard"):
         data.load_dataset(out)
