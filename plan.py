@@ -14,7 +14,8 @@ Methods (Sec. 4.2, Table 1): ``ours`` (learned physics), ``nophysics`` (O_bar = 
 outcome and the goal image) and ``oracle-objects`` (MuJoCo, and the cost of a sample is the pixel
 L2 between the simulated new block's segment and its nearest remaining goal segment).  All four run
 through the same ``algorithm1``: the oracles put the true simulator into line 6 (they observe the
-settled outcome) and make lines 8-9 the identity on pixels.  SAVP is not reproduced.
+settled outcome) and make lines 8-9 the identity on pixels.  Table 1's black-box column (SAVP in
+the paper) is an object-agnostic stand-in that plans through the same ``algorithm1``: experiments/savp.py.
 
 Metric (SPEC.md, OP3's public code): each goal block in turn is matched to the remaining built
 block with the smallest error = mean over xyz of the squared position difference + mean over rgb
