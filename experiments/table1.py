@@ -48,6 +48,23 @@ class Table1Config(plan.PlanConfig):
     "sets, comma-separated names (empty = the six tower sets of Table 1 found under --goals)"
     savp_dir: str = "runs/savp/table"
     "where `python -m experiments.savp --table` wrote its builds (the savp row, when --table-methods names savp)"
+    reuse: bool = False
+    "read a set's builds from OUT/ROW/ when an earlier run made them with the same checkpoint, goals and search (rows can then run as parallel processes and be joined)"
+
+
+REUSE_KEYS = ("checkpoint", "method", "search", "restarts", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples",
+              "action_range", "first", "limit", "seed", "threshold", "goal_source")
+
+
+def reusable(cfg: Table1Config, folder: Path, s: Path, m: str, search: str) -> dict | None:
+    """The stored summary of set ``s`` in ``folder`` when --reuse is on and it was made the same way."""
+    f = folder / f"summary_{s.name}.json"
+    if not cfg.reuse or not f.exists():
+        return None
+    summ = json.loads(f.read_text())
+    want = {**asdict(cfg), "method": m, "search": search}
+    same = all(summ["config"].get(k) == want.get(k) for k in REUSE_KEYS if k != "method") and summ.get("method") == m
+    return summ if same else None
 
 
 def entries(cfg: Table1Config) -> list[tuple[str, str, str]]:
@@ -102,8 +119,8 @@ def table(cfg: Table1Config, path: str = "") -> str:
         recs = []
         for s in sets:
             if m != "savp":
-                summ = run(replace(cfg, goals=str(s), out=str(folder), search=search), m,
-                           quiet=True, summary_name=f"summary_{s.name}.json")
+                summ = reusable(cfg, folder, s, m, search) or run(replace(cfg, goals=str(s), out=str(folder), search=search), m,
+                                                                  quiet=True, summary_name=f"summary_{s.name}.json")
                 print(f"table  {name:24s} {s.name:15s} {summ['n_success']}/{summ['n']}  "
                       f"{summ['seconds_per_action']:.2f} s/action", flush=True)
             recs += records(folder, s, goals[s])

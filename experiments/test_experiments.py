@@ -60,6 +60,14 @@ def test_table1_with_the_object_oracle_on_one_goal(tmp_path, capsys):
     assert json.loads((tmp_path / "plan/oracle-objects-restarts/summary_air-cube.json").read_text())["search"] == "restarts"
     assert (tmp_path / "t_accuracy.png").exists() and (tmp_path / "t.json").exists()
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith(f"wrote {out}")
+    # --reuse reads the builds made the same way, and rebuilds a row whose budget changed
+    rec = tmp_path / "plan/oracle-objects/air-cube" / f"{data.load_goals(GOALS / 'air-cube')[0]['id']}.json"
+    stamp = rec.stat().st_mtime_ns
+    args = ["--goals", str(GOALS / "air-cube"), "--limit", "1", "--table-methods", "oracle-objects", "--oracle-iters", "2",
+            "--out", str(tmp_path / "plan"), "--table-out", str(out), "--reuse"]
+    assert table1.table(table1.parse(args + ["--oracle-samples", "20"])) == row and rec.stat().st_mtime_ns == stamp
+    table1.table(table1.parse(args + ["--oracle-samples", "21"]))
+    assert rec.stat().st_mtime_ns != stamp
     with pytest.raises(data.UserError, match="unknown method 'magic'"):
         table1.parse(["--table-methods", "ours,magic"])
     with pytest.raises(data.UserError, match="unknown search 'beam'"):
