@@ -140,7 +140,7 @@ class TrainConfig:
 
 PRESETS = {  # the bare command is the medium model (the dataclass defaults); results/ is written only with --export
     "tiny": dict(data="data/tiny", out="runs/tiny", heldout=64, D=64, percept_width=8, physics_hidden=128,
-                 render_width=8, batch=16, steps=6000, minutes=4.0, make_data=True, warmup=100, eval_every=500, vgg_batch=0),
+                 render_width=8, batch=16, steps=6000, minutes=4.0, make_data=True, warmup=100, eval_every=500, vgg_batch=4),
     "paper": dict(out="runs/paper", D=256, percept_width=32, physics_hidden=512, render_width=32, vgg_batch=0),
 }
 
