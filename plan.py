@@ -86,8 +86,8 @@ class PlanConfig:
     "lines 4-5: cem (the paper's one CEM) | per-goal (one CEM per goal object left, on its distance alone) | restarts (--restarts CEMs); all share one budget"
     restarts: int = 2
     "independent CEMs of --search restarts (each gets 1/restarts of the samples of every round)"
-    action_range: str = "goals"
-    "the box actions are drawn from: goals (where goal blocks lie, GOAL_RANGE) | train (the training data's held block, TRAIN_RANGE)"
+    action_range: str = "train"
+    "the box actions are drawn from: train (the training data's held block, TRAIN_RANGE; default: it builds more, README section 3) | goals (where goal blocks lie, GOAL_RANGE)"
     shape_floor: float = 0.02
     "CEM: no shape's probability drops below this"
     settle_steps: int = 1000

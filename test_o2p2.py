@@ -513,7 +513,7 @@ def test_search_cem_reproduces_the_recorded_actions():
 
 
 def test_goal_range_covers_the_goal_blocks():
-    lo, hi = plan.action_ranges(plan.PlanConfig())  # the default: --action-range goals
+    lo, hi = plan.action_ranges(plan.PlanConfig(action_range="goals"))
     for name in ("bridge", "double-bridge", "pyramid", "spike", "stacked", "three-shapes", "sawyer"):
         P = np.array([b.pos for g in data.load_goals(GOALS / name) for b in g["blocks"]])
         fallen = P[:, 1] > 1.0  # two stacked blocks that fell towards the camera

@@ -121,8 +121,8 @@ class SavpConfig:
     "lines 4-5, plan.py's --search: cem | per-goal | restarts (per-goal is one CEM: every goal copy is the same image)"
     restarts: int = 2
     "independent CEMs of --search restarts"
-    action_range: str = "goals"
-    "the box actions are drawn from, plan.py's --action-range: goals | train"
+    action_range: str = "train"
+    "the box actions are drawn from, plan.py's --action-range: train | goals"
     shape_floor: float = 0.02
     "CEM: no shape's probability drops below this"
     settle_steps: int = 1000

@@ -5,7 +5,7 @@
 The validation goals are goals 10-29 of the pyramid, stacked and three-shapes sets (60 goals);
 Table 1 uses goals 0-9 of those sets and all of bridge, double-bridge and spike, so choosing a model
 here leaves Table 1 for the final report.  Each checkpoint builds them with Ours (Algorithm 1,
-Sec. 2.5) with one CEM of 3 x 300 over the goals' action range, and one line is printed per checkpoint:
+Sec. 2.5) with one CEM of 3 x 300 (``--action-range`` train by default), and one line is printed per checkpoint:
 
     validation CKPT  built n/60  pyramid a/20  stacked b/20  three-shapes c/20  order-error builds k/60  s/action t
 
@@ -45,6 +45,8 @@ class ValidateConfig:
     "torch CPU threads"
     seed: int = 0
     "goal j is planned with numpy Generator([seed, j])"
+    action_range: str = "train"
+    "plan.py's --action-range, the same for every candidate"
 
 
 def validation_goals(cfg: ValidateConfig) -> Path:
@@ -67,16 +69,17 @@ def validate(cfg: ValidateConfig, checkpoint: str) -> dict:
     out = Path(cfg.out) / name
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
-                   threads=cfg.threads, seed=cfg.seed, search="cem", action_range="goals")  # fixed, so candidates compare
+                   threads=cfg.threads, seed=cfg.seed, search="cem", action_range=cfg.action_range)  # fixed, so candidates compare
     summary = plan.run(pcfg, quiet=True)
     s = closed_loop.shares(closed_loop.load_records(out))
     res = dict(checkpoint=checkpoint, built=summary["n_success"], n=summary["n"],
                per_set={k: sum(v) for k, v in summary["per_set"].items()},
                order_error_builds=s["builds_with_order_error"], first_error=s["first_error"],
-               seconds_per_action=summary["seconds_per_action"], cem=summary["cem"])
+               seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], action_range=cfg.action_range)
     print(f"validation {checkpoint}  built {res['built']}/{res['n']}  "
           + "  ".join(f"{k} {res['per_set'].get(k, 0)}/{cfg.limit}" for k in SETS)
-          + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}",
+          + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}"
+          + f"  range {cfg.action_range}",
           flush=True)
     with open(Path(cfg.out) / "validation.jsonl", "a") as f:
         f.write(json.dumps(res) + "\n")
