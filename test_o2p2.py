@@ -496,8 +496,10 @@ def test_per_goal_finds_both_optima_where_one_cem_finds_one():
 
 
 def test_search_cem_reproduces_the_recorded_actions():
-    """--search cem at the training data's action range plans exactly the actions the planner
-    planned before the searches existed (recorded: the shipped model, 2 blocks of bridge/0, CEM 2 x 50)."""
+    """--search cem at the training data's action range plans exactly the actions it planned when
+    recorded (the shipped model, 2 blocks of bridge/0, CEM 2 x 50).  The first record was made with
+    the planner before the searches existed and the previous shipped weights; the current code gave
+    the same actions with those weights, and this record is the same run with today's weights."""
     goal = data.load_goals(GOALS / "bridge")[0]
     goal = {**goal, "blocks": goal["blocks"][:2], "masks": goal["masks"][:2]}
     cfg = plan.PlanConfig(iters=2, samples=50, threads=1, search="cem", action_range="train")
@@ -505,9 +507,9 @@ def test_search_cem_reproduces_the_recorded_actions():
     ep = plan.Episode("ours", goal, cfg, np.random.default_rng([0, 0]), plan.Learned(train.load_model(cfg.checkpoint)),
                       plan.ActionRenderer())
     steps = ep.run()
-    recorded = [[2.0, -0.5026470918629881, -0.17287145514692068, 0.12786215976859838, 2.0678234591283626,
-                 0.14293646585022327, 0.3467729341094275, 1.0],
-                [0.0, 0.5954726790620071, -0.17735286331919883, -0.1, 1.8047619276071174, 0.36236739802983153, 1.0,
+    recorded = [[2.0, -1.2325122074259116, -0.22844616538292895, -0.1, 1.9109469034615385, 0.06617396161459521,
+                 0.1663345974457614, 0.24079879300902485],
+                [0.0, 0.5954726790620072, -0.17735286331919883, -0.1, 1.8047619276071174, 0.36236739802983153, 1.0,
                  0.490126718207609]]
     assert [s["action"].tolist() for s in steps] == recorded and [s["goal_object"] for s in steps] == [0, 1]
 
