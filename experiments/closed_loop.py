@@ -98,13 +98,12 @@ def classify_build(r: dict, threshold: float = 0.2) -> dict:
 def shares(records: list[dict], threshold: float = 0.2) -> dict:
     """Counts of first-error labels over failed builds, and how many builds hold any out-of-order step."""
     labels = Counter(classify_build(r, threshold)["label"] for r in records)
-    any_order = sum(any(out_of_order([Block(**b) for b in r["goal"]], [int(a["goal_object"]) for a in r["actions"]]))
-                    for r in records)
+    has_order = [any(out_of_order([Block(**b) for b in r["goal"]], [int(a["goal_object"]) for a in r["actions"]]))
+                 for r in records]  # one check per build, shared by both counts below
     failed = len(records) - labels.pop(None, 0)
     return dict(builds=len(records), failed=failed, first_error={k: labels.get(k, 0) for k in LABELS},
-                builds_with_order_error=any_order,
-                built_with_order_error=sum(r["success"] and any(out_of_order(
-                    [Block(**b) for b in r["goal"]], [int(a["goal_object"]) for a in r["actions"]])) for r in records))
+                builds_with_order_error=sum(has_order),
+                built_with_order_error=sum(r["success"] and o for r, o in zip(records, has_order)))
 
 
 def load_records(folder) -> list[dict]:

@@ -52,7 +52,7 @@ class Table1Config(plan.PlanConfig):
     "read a set's builds from OUT/ROW/ when an earlier run made them with the same checkpoint, goals and search (rows can then run as parallel processes and be joined)"
 
 
-REUSE_KEYS = ("checkpoint", "method", "search", "restarts", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples",
+REUSE_KEYS = ("checkpoint", "search", "restarts", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples",
               "action_range", "first", "limit", "seed", "threshold", "goal_source")
 
 
@@ -63,7 +63,7 @@ def reusable(cfg: Table1Config, folder: Path, s: Path, m: str, search: str) -> d
         return None
     summ = json.loads(f.read_text())
     want = {**asdict(cfg), "method": m, "search": search}
-    same = all(summ["config"].get(k) == want.get(k) for k in REUSE_KEYS if k != "method") and summ.get("method") == m
+    same = all(summ["config"].get(k) == want.get(k) for k in REUSE_KEYS) and summ.get("method") == m
     return summ if same else None
 
 
