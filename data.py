@@ -442,7 +442,7 @@ def render_segment(world: World, block: Block) -> tuple[np.ndarray, np.ndarray]:
     return world.render() * mask[..., None], mask
 
 
-WORLDS: dict[tuple[int, bool], World] = {}  # scene_world's cache, keyed by (n, shadows)
+WORLDS: dict[tuple, World] = {}  # scene_world's cache, keyed by (n, shadows); plan.oracle_world's too
 
 
 def scene_world(n: int, shadows: bool = False) -> World:

@@ -100,6 +100,10 @@ class PlanConfig:
     "shadow maps in the oracles' renders and in goals made with --goal-source render (the pngs have them; far slower, see README)"
     batch: int = 500
     "samples per model call"
+    precision: str = "fp32"
+    "f_percept and f_physics while planning: fp32, or bf16 (autocast; f_percept ~30% faster on CPUs with bf16 units, object vectors within ~0.2%, so costs and chosen actions can differ slightly)"
+    render_process: bool = False
+    "line 6 in a second process, chunk by chunk, while f_percept encodes the chunk before (same segments and values; it needs a second core)"
     device: str = "cpu"
     "cpu or cuda"
     threads: int = 2
@@ -165,7 +169,8 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
 
     embed           actions (M, 8) numpy -> o_m torch (M, 1, D): replaces lines 6-8's
                     f_percept(observe(a)) (``observe`` is then not called), e.g. an embedder of
-                    actions, o_m = f_embed(a_m) (Sec. 4.4)
+                    actions, o_m = f_embed(a_m) (Sec. 4.4), or lines 6 and 8 overlapped over two
+                    processes (``RenderProcess.encode``, the same values)
     extra_cost      (actions (M, 8), o_m (M, D), o_bar (M, D), goal_index (M,) numpy ints into the
                     original S_goal / O_goal rows) -> torch or numpy (M,): added to d_m before line
                     14 (so CEM minimises the sum as well)
@@ -563,14 +568,75 @@ class ActionRenderer:
         self.ref.close()
 
 
+def _render_worker(conn) -> None:
+    """The second process of ``RenderProcess``: receives action chunks (k, 8), sends back
+    ``ActionRenderer.segments`` of each (uint8 (k, 64, 64, 3), bool (k, 64, 64)); None stops it."""
+    r = ActionRenderer()
+    while (a := conn.recv()) is not None:
+        conn.send(r.segments([action_block(x) for x in a]))
+    r.close()
+
+
+class RenderProcess:
+    """Line 6 in a second process (``--render-process``), overlapped with line 8: while f_percept
+    encodes chunk c of the samples, the other process renders chunk c+1.  The segments are
+    ``ActionRenderer``'s, so every value is unchanged; only the wall clock falls (towards the larger
+    of line 6 and line 8 instead of their sum), and only where a second core is free.
+
+    ``__call__`` renders without overlap (for callers that want segments); ``encode(a, percept)``
+    is lines 6-8, f_percept(observe(a)), pipelined (``Episode`` passes it to ``algorithm1``)."""
+
+    CHUNK = 100  # samples per hand-over: small enough that the first chunk's wait is short
+
+    def __init__(self):
+        import multiprocessing as mp
+        ctx = mp.get_context("spawn")  # a fresh interpreter: its own GL context, nothing forked
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_render_worker, args=(child,), daemon=True)
+        self.proc.start()
+
+    def _chunks(self, actions):
+        return [np.asarray(actions[i:i + self.CHUNK]) for i in range(0, len(actions), self.CHUNK)]
+
+    def _get(self) -> torch.Tensor:
+        seg, mask = self.conn.recv()
+        return to_segments(seg, mask[:, None])[:, 0]  # (k, 3, 64, 64)
+
+    def __call__(self, actions: np.ndarray) -> torch.Tensor:
+        with TIMERS("render", len(actions)):
+            out = []
+            for c in self._chunks(actions):
+                self.conn.send(c)
+                out.append(self._get())
+            return torch.cat(out)
+
+    def encode(self, actions: np.ndarray, percept) -> torch.Tensor:
+        """Lines 6 and 8 for the new block, overlapped: actions (M, 8) -> o_m (M, 1, D)."""
+        chunks, out = self._chunks(actions), []
+        self.conn.send(chunks[0])
+        for i in range(len(chunks)):
+            with TIMERS("render wait", len(chunks[i])):  # the time f_percept did not cover
+                s = self._get()
+            if i + 1 < len(chunks):
+                self.conn.send(chunks[i + 1])
+            out.append(percept(s[:, None]))  # (k, 1, D)
+        return torch.cat(out)
+
+    def close(self):
+        if self.proc.is_alive():
+            self.conn.send(None)
+            self.proc.join(timeout=10)
+
+
 # ----------------------------------------------------------------------------------------------
 # Lines 8-10: f_percept and f_physics as Algorithm 1 calls them
 # ----------------------------------------------------------------------------------------------
 class Learned:
     """f_percept and f_physics in the form ``algorithm1`` calls them, batched in chunks."""
 
-    def __init__(self, model, physics: bool = True, device: str = "cpu", batch: int = 500):
+    def __init__(self, model, physics: bool = True, device: str = "cpu", batch: int = 500, precision: str = "fp32"):
         self.model, self.use_physics, self.device, self.batch = model, physics, torch.device(device), batch
+        self.autocast = torch.autocast(self.device.type, torch.bfloat16, enabled=precision == "bf16")
 
     @torch.no_grad()
     def percept(self, S: torch.Tensor) -> torch.Tensor:
@@ -578,8 +644,8 @@ class Learned:
         B, n = S.shape[:2]
         if n == 0:
             return torch.zeros(B, 0, self.model.percept.D)
-        with TIMERS("percept", B * n):
-            return torch.cat([self.model.percept(S[i:i + self.batch].to(self.device)).cpu()
+        with TIMERS("percept", B * n), self.autocast:
+            return torch.cat([self.model.percept(S[i:i + self.batch].to(self.device)).float().cpu()
                               for i in range(0, B, self.batch)])
 
     @torch.no_grad()
@@ -588,8 +654,8 @@ class Learned:
         Row 0 is f_trans(o_0) + sum_{j>0} f_interact(o_0, o_j) + o_0 (physics.py), so only it is computed."""
         if not self.use_physics:
             return O_m[:, 0]  # No physics: O_bar = O
-        with TIMERS("physics", len(O_m)):
-            return torch.cat([self.model.physics.first(O_m[i:i + self.batch].to(self.device)).cpu()
+        with TIMERS("physics", len(O_m)), self.autocast:
+            return torch.cat([self.model.physics.first(O_m[i:i + self.batch].to(self.device)).float().cpu()
                               for i in range(0, len(O_m), self.batch)])
 
 
@@ -606,7 +672,6 @@ class Episode:
         self.oracle = method in ORACLES
         n = len(goal["blocks"])
         self.world = scene_world(n, cfg.shadows)  # the real world: line 15 and line 3
-        self.sim = scene_world(n, cfg.oracle_shadows) if self.oracle else None  # the oracles' simulator
         self.placed: list[Block] = []
         self.lo, self.hi = action_ranges(cfg)
 
@@ -637,12 +702,12 @@ class Episode:
         if not self.oracle:
             return self.renderer(actions)  # (M, 3, 64, 64)
         with TIMERS("simulate", len(actions)):
-            out = []
+            out, sim = [], oracle_world(self.placed, self.cfg.oracle_shadows)
             for a in actions:  # MuJoCo: drop a_m onto the placed blocks, let it settle, look
-                self.sim.drop(self.placed, action_block(a), self.cfg.settle_steps)
-                img = self.sim.render()
+                sim.drop(self.placed, action_block(a), self.cfg.settle_steps)
+                img = sim.render()
                 if self.method == "oracle-objects":
-                    img = img * self.sim.masks()[-1][..., None]  # the new block's segment
+                    img = img * sim.masks()[-1][..., None]  # the new block's segment
                 out.append(img)
             return images(np.stack(out))  # (M, 3, 64, 64)
 
@@ -657,8 +722,25 @@ class Episode:
                               self.cfg.elite_frac, self.cfg.restarts)
 
     def run(self, on_step=None, **hooks) -> list[dict]:
+        if isinstance(self.renderer, RenderProcess) and not self.oracle:  # lines 6 and 8 overlapped, same values
+            hooks.setdefault("embed", lambda a: self.renderer.encode(a, self.percept))
         return algorithm1(self.S_goal(), self.percept, self.physics_new, self.observe, self.segment_placed,
                           self.execute, self.search, on_step, **hooks)
+
+
+def oracle_world(placed: list[Block], shadows: bool = False) -> World:
+    """The oracles' simulator: room for the placed blocks and one more block of any shape, and no
+    more, since every parked body still costs MuJoCo collision checks (results/NOTES.md: a drop
+    onto 3 placed blocks took 20.7 ms in scene_world(5)'s 16 bodies).  Cached in ``data.WORLDS``.
+
+    >>> w = oracle_world([Block("cube", [0, 0, 0])]); sorted(w.capacity.values())
+    [1, 1, 2]
+    """
+    cap = tuple(sum(b.shape == s for b in placed) + 1 for s in SHAPES)
+    key = ("oracle", cap, shadows)
+    if key not in data.WORLDS:
+        data.WORLDS[key] = World(dict(zip(SHAPES, cap)), shadows=shadows)
+    return data.WORLDS[key]
 
 
 def goal_views(goal: dict, cfg: PlanConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -767,6 +849,8 @@ def check_config(cfg: PlanConfig) -> None:
         raise UserError(f"--elite-frac must be in (0, 1], got {cfg.elite_frac}")
     if not 0 <= cfg.shape_floor < 1 / len(SHAPES):
         raise UserError(f"--shape-floor must be in [0, 1/3), got {cfg.shape_floor}")
+    if cfg.precision not in ("fp32", "bf16"):
+        raise UserError(f"--precision must be fp32 or bf16, not {cfg.precision!r}")
     if cfg.batch < 1 or cfg.settle_steps < 1:
         raise UserError("--batch and --settle-steps must be positive")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
@@ -840,8 +924,9 @@ def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary
     torch.set_num_threads(cfg.threads)
     learned, renderer = None, None
     if method not in ORACLES:
-        learned = Learned(train.load_model(cfg.checkpoint, cfg.device), method == "ours", cfg.device, cfg.batch)
-        renderer = ActionRenderer()
+        learned = Learned(train.load_model(cfg.checkpoint, cfg.device), method == "ours", cfg.device, cfg.batch,
+                          cfg.precision)
+        renderer = RenderProcess() if cfg.render_process else ActionRenderer()
     goals = {s: data.load_goals(s)[cfg.first: cfg.first + cfg.limit if cfg.limit else None] for s in sets}
     if cfg.search == "per-goal":  # the first step shares its samples over every goal object
         check_split("per-goal", cfg.oracle_samples if method in ORACLES else cfg.samples,

@@ -599,6 +599,21 @@ def test_fast_segments_equal_data_render_segment():
     ref.close()
 
 
+def test_render_process_gives_the_same_segments_and_vectors():
+    lo, hi = plan.action_ranges(plan.PlanConfig())
+    A = plan.ActionDist(lo, hi).sample(np.random.default_rng(4), 150)  # two chunks of RenderProcess.CHUNK
+    r, p = plan.ActionRenderer(), plan.RenderProcess()
+    try:
+        S = r(A)
+        assert torch.equal(p(A), S)
+        learned = plan.Learned(_tiny_model())
+        assert torch.equal(p.encode(A, learned.percept), learned.percept(S[:, None]))  # lines 6-8 overlapped
+    finally:
+        r.close()
+        p.close()
+    assert not p.proc.is_alive()
+
+
 def _tiny_model():
     import train
     torch.manual_seed(0)

@@ -44,8 +44,8 @@ def bench(cfg: BenchPlanConfig) -> dict:
     goal = {**goal, "blocks": goal["blocks"][:cfg.actions], "masks": goal["masks"][:cfg.actions]}
     oracle = cfg.method in plan.ORACLES
     learned = None if oracle else plan.Learned(train.load_model(cfg.checkpoint, cfg.device), cfg.method == "ours",
-                                               cfg.device, cfg.batch)
-    renderer = None if oracle else plan.ActionRenderer()
+                                               cfg.device, cfg.batch, cfg.precision)
+    renderer = None if oracle else plan.RenderProcess() if cfg.render_process else plan.ActionRenderer()
     ep = plan.Episode(cfg.method, goal, cfg, np.random.default_rng([cfg.seed, cfg.first]), learned, renderer)
     plan.TIMERS.clear()
     t0, c0 = time.perf_counter(), time.process_time()
