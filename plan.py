@@ -100,6 +100,14 @@ class PlanConfig:
     "shadow maps in the oracles' renders and in goals made with --goal-source render (the pngs have them; far slower, see README)"
     batch: int = 500
     "samples per model call"
+    extra_terms: bool = False
+    "beyond Algorithm 1 for the block world: add Sec. 4.4's two pixel terms (the Sawyer's cost, pixel_terms) to d_m; ours and nophysics"
+    w_obs: float = 10.0
+    "--extra-terms: weight of L2(f_render(o_bar), s_goal) (mean squared [0, 1] pixel error, times the mean distance between goal objects)"
+    w_move: float = 10.0
+    "--extra-terms: weight of L2(f_render(o_m), f_render(o_bar)), how far f_physics moves the new block (same units)"
+    extra_frac: float = 0.25
+    "--extra-terms: the pixel terms are rendered for this best fraction (by d_m) of each batch; the rest get the batch's largest"
     precision: str = "fp32"
     "f_percept and f_physics while planning: fp32, or bf16 (autocast; f_percept ~30% faster on CPUs with bf16 units, object vectors within ~0.2%, so costs and chosen actions can differ slightly)"
     render_process: bool = False
@@ -659,6 +667,49 @@ class Learned:
                               for i in range(0, len(O_m), self.batch)])
 
 
+def pixel_terms(f_render, O_goal: torch.Tensor, S_goal: torch.Tensor, w_obs: float = 10.0, w_move: float = 10.0,
+                frac: float = 0.25):
+    """Sec. 4.4's two pixel terms as ``algorithm1``'s ``extra_cost`` hook: "a pixelwise L2 distance
+    between the observed and rendered object segments and between the rendered object segments
+    before and after use of the physics module",
+
+        d_m += c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
+
+    with L2 the mean squared pixel error, s_goal the segment of the goal object nearest o_bar and c
+    the mean distance between the goal's object vectors (so the weights do not depend on the
+    model's scale).  The second term is large when f_physics moves the new block, e.g. when it
+    is predicted to fall.  f_render runs only for the best ``frac`` of each batch by d_m; the
+    rest get the batch's largest term.  The Sawyer (sawyer_sim.py) plans with it; plan.py's
+    ``--extra-terms`` adds it to the block world, beyond the paper's Algorithm 1.
+    f_render: O (B, 1, D) -> (I_hat, ...); O_goal (N, D); S_goal (N, 3, 64, 64).
+
+    A toy f_render that paints the first 3 numbers of o as a colour; w_move only, so the cost is
+    c times the squared colour change (c = sqrt(2), the distance between the two goal vectors):
+
+    >>> f = lambda O: (O[:, 0, :3, None, None].expand(-1, 3, 64, 64),)
+    >>> cost = pixel_terms(f, torch.eye(4)[:2], torch.zeros(2, 3, 64, 64), w_obs=0.0, w_move=3.0, frac=1.0)
+    >>> o_m, o_bar = torch.zeros(2, 4), torch.tensor([[0.0, 0, 0, 0], [1, 0, 0, 0]])
+    >>> [round(x, 3) for x in cost(None, o_m, o_bar, np.array([0, 0])).tolist()]   # 3 * sqrt(2) * 1/3
+    [0.0, 1.414]
+    """
+    c = float(torch.pdist(O_goal).mean()) if len(O_goal) > 1 else float(O_goal.norm(dim=1).mean())
+
+    @torch.no_grad()
+    def extra_cost(a, o_m, o_bar, goal_index):
+        d = (o_bar - O_goal[goal_index]).norm(dim=1)  # line 12's d_m again, to choose whom to render   (M,)
+        k = max(1, int(np.ceil(frac * len(o_bar))))
+        best = torch.argsort(d)[:k]  # (k,)
+        R = f_render(torch.cat([o_bar[best], o_m[best]])[:, None])[0]  # f_render(o_bar), f_render(o_m)   (2k, 3, 64, 64)
+        R_bar, R_m = R[:k], R[k:]
+        term = c * (w_obs * ((R_bar - S_goal[goal_index[best.numpy()]]) ** 2).mean((1, 2, 3))
+                    + w_move * ((R_m - R_bar) ** 2).mean((1, 2, 3)))  # (k,)
+        out = torch.full((len(o_bar),), float(term.max()))
+        out[best] = term
+        return out
+
+    return extra_cost
+
+
 # ----------------------------------------------------------------------------------------------
 # The four methods: the functions algorithm1 is run with
 # ----------------------------------------------------------------------------------------------
@@ -724,6 +775,11 @@ class Episode:
     def run(self, on_step=None, **hooks) -> list[dict]:
         if isinstance(self.renderer, RenderProcess) and not self.oracle:  # lines 6 and 8 overlapped, same values
             hooks.setdefault("embed", lambda a: self.renderer.encode(a, self.percept))
+        if self.cfg.extra_terms and not self.oracle:  # beyond Algorithm 1: Sec. 4.4's pixel terms in d_m
+            S = self.S_goal()
+            hooks.setdefault("extra_cost", pixel_terms(lambda O: self.learned.model.render(O, None),
+                                                       self.percept(S[None])[0], S, self.cfg.w_obs, self.cfg.w_move,
+                                                       self.cfg.extra_frac))
         return algorithm1(self.S_goal(), self.percept, self.physics_new, self.observe, self.segment_placed,
                           self.execute, self.search, on_step, **hooks)
 
@@ -849,6 +905,8 @@ def check_config(cfg: PlanConfig) -> None:
         raise UserError(f"--elite-frac must be in (0, 1], got {cfg.elite_frac}")
     if not 0 <= cfg.shape_floor < 1 / len(SHAPES):
         raise UserError(f"--shape-floor must be in [0, 1/3), got {cfg.shape_floor}")
+    if not 0 < cfg.extra_frac <= 1:
+        raise UserError(f"--extra-frac must be in (0, 1], got {cfg.extra_frac}")
     if cfg.precision not in ("fp32", "bf16"):
         raise UserError(f"--precision must be fp32 or bf16, not {cfg.precision!r}")
     if cfg.batch < 1 or cfg.settle_steps < 1:

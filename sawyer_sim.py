@@ -37,7 +37,7 @@ lines 6-8, and the cost of a sample is
 
     d_m = ||o_goal - o_bar||_2 + c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
 
-with L2 the mean squared pixel error, c the mean distance between the goal's object vectors (so
+with L2 the mean squared pixel error (plan.pixel_terms, shared with plan.py's --extra-terms), c the mean distance between the goal's object vectors (so
 the weights do not depend on the model's scale), s_goal the observed segment of the nearest goal object
 (the paper: "a pixelwise L2 distance between the observed and rendered object segments and
 between the rendered object segments before and after use of the physics module").
@@ -602,23 +602,14 @@ class Builder:
         w.recording = [] if record else None
         plan_s, t_exec = [0.0], [0.0]
         O_goal = self.learned.percept(S_goal[None])[0] if len(S_goal) else None
-        scale = float(torch.pdist(O_goal).mean()) if O_goal is not None and len(O_goal) > 1 else \
-            float(O_goal.norm(dim=1).mean()) if O_goal is not None else 1.0  # the pixel terms' unit
 
         def embed(a):
             return self.embedder(a)[:, None]  # (M, 1, D)
 
-        def extra_cost(a, o_m, o_bar, goal_index):
-            d = (o_bar - O_goal[goal_index]).norm(dim=1)  # line 12's d_m again, to choose whom to render
-            k = max(1, int(np.ceil(cfg.extra_frac * len(a))))
-            best = torch.argsort(d)[:k]
-            R = self.model.render(torch.cat([o_bar[best], o_m[best]])[:, None], None)[0]  # (2k, 3, 64, 64)
-            R_bar, R_m = R[:k], R[k:]
-            term = scale * (cfg.w_obs * ((R_bar - S_goal[goal_index[best.numpy()]]) ** 2).mean((1, 2, 3))
-                    + cfg.w_move * ((R_m - R_bar) ** 2).mean((1, 2, 3)))
-            out = torch.full((len(a),), float(term.max()))
-            out[best] = term
-            return out
+        extra_cost = None  # Sec. 4.4's two pixel terms (plan.pixel_terms)
+        if cfg.extra_terms and O_goal is not None:
+            extra_cost = plan.pixel_terms(lambda O: self.model.render(O, None), O_goal, S_goal, cfg.w_obs, cfg.w_move,
+                                          cfg.extra_frac)
 
         def search(cost_fn):
             t = time.perf_counter()
@@ -638,7 +629,7 @@ class Builder:
             steps = plan.algorithm1(S_goal, self.learned.percept, self.learned.physics_new, self.renderer,
                                     self.observe_camera, execute, search,
                                     embed=embed if cfg.embedder else None,
-                                    extra_cost=extra_cost if cfg.extra_terms else None)
+                                    extra_cost=extra_cost)
         built = w.blocks()
         s = plan.score_build(goal["blocks"], built, cfg.threshold)
         frames = w.recording or []

@@ -652,6 +652,17 @@ def test_learned_method_runs_end_to_end_on_one_goal():
     assert float(d) == pytest.approx(steps[1]["d"], rel=1e-4)
 
 
+def test_extra_terms_add_a_nonnegative_pixel_cost_to_d_m():
+    goal = data.load_goals(GOALS / "bridge")[0]
+    goal = {**goal, "blocks": goal["blocks"][:1], "masks": goal["masks"][:1]}
+    learned, renderer, d = plan.Learned(_tiny_model()), plan.ActionRenderer(), {}
+    for extra in (False, True):
+        cfg = plan.PlanConfig(iters=1, samples=40, extra_terms=extra, extra_frac=0.5)
+        d[extra] = plan.Episode("ours", goal, cfg, np.random.default_rng(0), learned, renderer).run()[0]["d_all"]
+    renderer.close()
+    gap = d[True] - d[False]  # the same 40 uniform samples, scored with and without the pixel terms
+    assert (gap >= 0).all() and (gap > 0).all()  # every sample pays c * (w_obs L2 + w_move L2) > 0
+    assert np.isclose(gap, gap.max(), rtol=1e-6).sum() >= 20 and gap.min() < gap.max()  # the best half rendered; the rest get the largest
 # -- the oracle builds a one-block goal -------------------------------------------------------------
 def test_oracle_objects_builds_a_one_block_goal():
     goal = {"id": "one", "blocks": [Block("cube", [0.6, -0.25, -0.1], data.yaw_quat(0.3), [0.9, 0.3, 0.1])],

@@ -47,6 +47,8 @@ class ValidateConfig:
     "goal j is planned with numpy Generator([seed, j])"
     action_range: str = "train"
     "plan.py's --action-range, the same for every candidate"
+    extra_terms: bool = False
+    "plan.py's --extra-terms (Sec. 4.4's pixel terms in the cost, beyond Algorithm 1); its runs are named NAME_extra"
 
 
 def validation_goals(cfg: ValidateConfig) -> Path:
@@ -66,20 +68,22 @@ def validation_goals(cfg: ValidateConfig) -> Path:
 def validate(cfg: ValidateConfig, checkpoint: str) -> dict:
     c = Path(checkpoint)
     name = f"{c.parent.parent.name}_{c.stem}" if c.parent.name == "snapshots" else c.stem  # RUN_stepN_Mmin
-    out = Path(cfg.out) / name
+    out = Path(cfg.out) / (name + ("_extra" if cfg.extra_terms else ""))
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
-                   threads=cfg.threads, seed=cfg.seed, search="cem", action_range=cfg.action_range)  # fixed, so candidates compare
+                   threads=cfg.threads, seed=cfg.seed, search="cem", action_range=cfg.action_range,
+                   extra_terms=cfg.extra_terms)  # fixed, so candidates compare
     summary = plan.run(pcfg, quiet=True)
     s = closed_loop.shares(closed_loop.load_records(out))
     res = dict(checkpoint=checkpoint, built=summary["n_success"], n=summary["n"],
                per_set={k: sum(v) for k, v in summary["per_set"].items()},
                order_error_builds=s["builds_with_order_error"], first_error=s["first_error"],
-               seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], action_range=cfg.action_range)
+               seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], action_range=cfg.action_range,
+               extra_terms=cfg.extra_terms)
     print(f"validation {checkpoint}  built {res['built']}/{res['n']}  "
           + "  ".join(f"{k} {res['per_set'].get(k, 0)}/{cfg.limit}" for k in SETS)
           + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}"
-          + f"  range {cfg.action_range}",
+          + f"  range {cfg.action_range}" + ("  extra-terms" if cfg.extra_terms else ""),
           flush=True)
     with open(Path(cfg.out) / "validation.jsonl", "a") as f:
         f.write(json.dumps(res) + "\n")
