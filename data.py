@@ -838,7 +838,7 @@ def cli(cls, presets: dict[str, dict], argv=None, description: str = ""):
     >>> cli(C, {"tiny": {"n": 2}}, ["--tiny", "--n", "3", "--fast"])
     C(n=3, fast=True)
     """
-    docs = field_docs(cls)
+    docs = {k: v.replace("%", "%%") for k, v in field_docs(cls).items()}  # argparse %-formats help strings
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for name, values in presets.items():
         p.add_argument(f"--{name}", action="store_true", help=f"preset: {values}")

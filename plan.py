@@ -109,7 +109,7 @@ class PlanConfig:
     extra_frac: float = 0.25
     "--extra-terms: the pixel terms are rendered for this best fraction (by d_m) of each batch; the rest get the batch's largest"
     precision: str = "fp32"
-    "f_percept and f_physics while planning: fp32, or bf16 (autocast; f_percept ~30% faster on CPUs with bf16 units, object vectors within ~0.2%, so costs and chosen actions can differ slightly)"
+    "f_percept and f_physics while planning: fp32, or bf16 (autocast; f_percept about a third faster on CPUs with bf16 units, object vectors within ~0.2%, so costs and chosen actions can differ slightly)"
     render_process: bool = False
     "line 6 in a second process, chunk by chunk, while f_percept encodes the chunk before (same segments and values; it needs a second core)"
     device: str = "cpu"

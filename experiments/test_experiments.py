@@ -190,3 +190,17 @@ def test_closed_loop_report_names_each_search_beside_the_teacher_forced_shares(t
     assert lines[1].startswith("teacher-forced --search cem (") and "4 steps): perception 25%" in lines[1], lines
     with pytest.raises(data.UserError, match="no .*diagnose.json: run `python -m experiments.diagnose"):
         closed_loop.main([str(tmp_path / "run"), "--diagnose", str(tmp_path / "none/diagnose.json")])
+
+
+def test_every_config_prints_its_help(capsys):
+    """Every script's --help (argparse %-formats help strings: a bare % in a field's docstring broke it once)."""
+    import train
+    from experiments import bench_plan, bench_train, savp, validate
+    configs = [data.DataConfig, train.TrainConfig, plan.PlanConfig, sawyer_eval.SawyerEvalConfig, bench_plan.BenchPlanConfig,
+               bench_train.BenchConfig, compare_goals.CompareConfig, diagnose.DiagnoseConfig, figures.FiguresConfig,
+               savp.SavpConfig, table1.Table1Config, validate.ValidateConfig]
+    for cls in configs:
+        with pytest.raises(SystemExit) as e:
+            data.cli(cls, {}, ["--help"])
+        assert e.value.code == 0, cls
+        assert "--seed" in capsys.readouterr().out or cls in (compare_goals.CompareConfig, bench_train.BenchConfig)
