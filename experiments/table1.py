@@ -28,6 +28,7 @@ from experiments import closed_loop
 from experiments.common import tower_sets
 from plan import run
 
+PLAN_DEFAULTS = asdict(plan.PlanConfig())  # what a summary written before a field existed ran with
 TABLE_NAMES = {"nophysics": "No physics", "ours": "Ours", "oracle-pixels": "Oracle (pixels)",
                "oracle-objects": "Oracle (objects)"}
 PAPER_TABLE1 = {"nophysics": 0, "savp": 24, "ours": 76, "oracle-pixels": 71, "oracle-objects": 92}
@@ -53,7 +54,19 @@ class Table1Config(plan.PlanConfig):
 
 
 REUSE_KEYS = ("checkpoint", "search", "restarts", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples",
-              "action_range", "first", "limit", "seed", "threshold", "goal_source")
+              "action_range", "seed", "threshold", "goal_source", "extra_terms", "w_obs", "w_move", "extra_frac")
+
+
+def covers(made: dict, want: dict) -> bool:
+    """Whether a run of goals made["first"] .. (+ made["limit"]; 0 = all) holds every goal of ``want``'s range
+    (goal j is planned with Generator([seed, j]) whatever the range, so a subset's builds are the same).
+
+    >>> covers(dict(first=0, limit=10), dict(first=0, limit=3)), covers(dict(first=0, limit=3), dict(first=0, limit=10))
+    (True, False)
+    """
+    if made.get("first", 0) > want["first"]:
+        return False
+    return not made.get("limit") or (bool(want["limit"]) and made["first"] + made["limit"] >= want["first"] + want["limit"])
 
 
 def reusable(cfg: Table1Config, folder: Path, s: Path, m: str, search: str) -> dict | None:
@@ -63,8 +76,8 @@ def reusable(cfg: Table1Config, folder: Path, s: Path, m: str, search: str) -> d
         return None
     summ = json.loads(f.read_text())
     want = {**asdict(cfg), "method": m, "search": search}
-    same = all(summ["config"].get(k) == want.get(k) for k in REUSE_KEYS) and summ.get("method") == m
-    return summ if same else None
+    same = all(summ["config"].get(k, PLAN_DEFAULTS.get(k)) == want.get(k) for k in REUSE_KEYS) and summ.get("method") == m
+    return summ if same and covers(summ["config"], want) else None
 
 
 def entries(cfg: Table1Config) -> list[tuple[str, str, str]]:
@@ -119,11 +132,14 @@ def table(cfg: Table1Config, path: str = "") -> str:
         recs = []
         for s in sets:
             if m != "savp":
-                summ = reusable(cfg, folder, s, m, search) or run(replace(cfg, goals=str(s), out=str(folder), search=search), m,
-                                                                  quiet=True, summary_name=f"summary_{s.name}.json")
-                print(f"table  {name:24s} {s.name:15s} {summ['n_success']}/{summ['n']}  "
-                      f"{summ['seconds_per_action']:.2f} s/action", flush=True)
-            recs += records(folder, s, goals[s])
+                reusable(cfg, folder, s, m, search) or run(replace(cfg, goals=str(s), out=str(folder), search=search), m,
+                                                           quiet=True, summary_name=f"summary_{s.name}.json")
+            rs = records(folder, s, goals[s])
+            recs += rs
+            if m != "savp":
+                sec = sum(r["seconds"] for r in rs) / max(sum(len(r["actions"]) for r in rs), 1)
+                print(f"table  {name:24s} {s.name:15s} {sum(r['success'] for r in rs)}/{len(rs)}  {sec:.2f} s/action",
+                      flush=True)
         n_act = sum(len(r["actions"]) for r in recs)
         cells[name] = dict(label=row_name(m, search, ex), folder=str(folder), search=search,
                            per_set={s.name: [r["success"] for r in recs if r["set"] == s.name] for s in sets},

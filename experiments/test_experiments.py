@@ -68,6 +68,11 @@ def test_table1_with_the_object_oracle_on_one_goal(tmp_path, capsys):
     assert table1.table(table1.parse(args + ["--oracle-samples", "20"])) == row and rec.stat().st_mtime_ns == stamp
     table1.table(table1.parse(args + ["--oracle-samples", "21"]))
     assert rec.stat().st_mtime_ns != stamp
+    stamp = rec.stat().st_mtime_ns  # a run of more goals holds the builds of fewer: read, not rebuilt
+    assert "/2 |" in table1.table(table1.parse(args + ["--oracle-samples", "21", "--limit", "2"])) and rec.stat().st_mtime_ns != stamp
+    stamp = rec.stat().st_mtime_ns
+    table1.table(table1.parse(args + ["--oracle-samples", "21"]))
+    assert rec.stat().st_mtime_ns == stamp
     with pytest.raises(data.UserError, match="unknown method 'magic'"):
         table1.parse(["--table-methods", "ours,magic"])
     with pytest.raises(data.UserError, match="unknown search 'beam'"):
