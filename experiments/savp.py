@@ -82,7 +82,7 @@ class SavpConfig:
     clip: float = 1.0
     "max gradient norm; 0 = no clipping"
     precision: str = "auto"
-    "bf16 (autocast), fp32, or auto (bf16 where the hardware has fast bf16), as train.py"
+    "bf16 (autocast), fp32, or auto (bf16 where the hardware has fast bf16), as train.py; for training and for planning's predictor"
     steps: int = 100000
     "training steps (stops earlier at --minutes)"
     minutes: float = 55.0
@@ -391,14 +391,16 @@ def compose(scene: np.ndarray, seg: np.ndarray, mask: np.ndarray) -> np.ndarray:
 class Pixels:
     """f_pixels as planning calls it: no gradients, batched in chunks."""
 
-    def __init__(self, model: UNet, device: str = "cpu", batch: int = 500):
-        self.model, self.device, self.batch = model, torch.device(device), batch
+    def __init__(self, model: UNet, device: str = "cpu", batch: int = 500, precision: str = "fp32"):
+        self.model, self.device, self.batch = model.to(memory_format=torch.channels_last), torch.device(device), batch
+        self.autocast = torch.autocast(self.device.type, torch.bfloat16, enabled=precision == "bf16")
 
     @torch.no_grad()
     def __call__(self, I0: torch.Tensor) -> torch.Tensor:
-        """I0 (B, 3, 64, 64) -> I1_hat (B, 3, 64, 64)."""
-        with plan.TIMERS("predict", len(I0)):
-            return torch.cat([self.model(I0[i:i + self.batch].to(self.device)).cpu() for i in range(0, len(I0), self.batch)])
+        """I0 (B, 3, 64, 64) -> I1_hat (B, 3, 64, 64).  bf16 + channels_last: 1.9 against 9.4 CPU ms an image (one thread)."""
+        with plan.TIMERS("predict", len(I0)), self.autocast:
+            return torch.cat([self.model(I0[i:i + self.batch].to(self.device, memory_format=torch.channels_last)).float().cpu()
+                              for i in range(0, len(I0), self.batch)])
 
 
 class PixelEpisode(plan.Episode):
@@ -424,7 +426,8 @@ class PixelEpisode(plan.Episode):
         """Line 6: I0_m for each action, (M, 3, 64, 64)."""
         scene = self.scene()
         with plan.TIMERS("render", len(actions)):
-            I0_m = [compose(scene, *self.renderer.segment(plan.action_block(a))) for a in actions]
+            seg, mask = self.renderer.segments([plan.action_block(a) for a in actions])  # line 6, batched
+            I0_m = [compose(scene, s, m) for s, m in zip(seg, mask)]
         return images(np.stack(I0_m))
 
     def physics_new(self, O_m: torch.Tensor) -> torch.Tensor:
@@ -441,7 +444,8 @@ def setup_planning(cfg: SavpConfig) -> Pixels:
     """The trained predictor (or the error that names its training command), before anything slow."""
     torch.set_num_threads(cfg.threads)
     data.seed_everything(cfg.seed)
-    return Pixels(load_predictor(cfg.weights, cfg.device), cfg.device, cfg.plan_batch)
+    model = load_predictor(cfg.weights, cfg.device)
+    return Pixels(model, cfg.device, cfg.plan_batch, train.choose_precision(cfg.precision, torch.device(cfg.device)))
 
 
 def table_column(cfg: SavpConfig) -> dict:
