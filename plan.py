@@ -580,6 +580,7 @@ def _render_worker(conn) -> None:
     """The second process of ``RenderProcess``: receives action chunks (k, 8), sends back
     ``ActionRenderer.segments`` of each (uint8 (k, 64, 64, 3), bool (k, 64, 64)); None stops it."""
     r = ActionRenderer()
+    conn.send("ready")
     while (a := conn.recv()) is not None:
         conn.send(r.segments([action_block(x) for x in a]))
     r.close()
@@ -602,6 +603,8 @@ class RenderProcess:
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_render_worker, args=(child,), daemon=True)
         self.proc.start()
+        if not self.conn.poll(120) or self.conn.recv() != "ready":  # its imports and GL context take ~2 s
+            raise UserError("the render process did not start; run without --render-process")
 
     def _chunks(self, actions):
         return [np.asarray(actions[i:i + self.CHUNK]) for i in range(0, len(actions), self.CHUNK)]

@@ -498,8 +498,9 @@ def test_per_goal_finds_both_optima_where_one_cem_finds_one():
 def test_search_cem_reproduces_the_recorded_actions():
     """--search cem at the training data's action range plans exactly the actions it planned when
     recorded (the shipped model, 2 blocks of bridge/0, CEM 2 x 50).  The first record was made with
-    the planner before the searches existed and the previous shipped weights; the current code gave
-    the same actions with those weights, and this record is the same run with today's weights."""
+    the planner before the searches existed and an earlier shipped model; each time the weights
+    changed, the current code first gave the old record with the old weights, then this was
+    re-recorded with the new ones."""
     goal = data.load_goals(GOALS / "bridge")[0]
     goal = {**goal, "blocks": goal["blocks"][:2], "masks": goal["masks"][:2]}
     cfg = plan.PlanConfig(iters=2, samples=50, threads=1, search="cem", action_range="train")
@@ -507,10 +508,10 @@ def test_search_cem_reproduces_the_recorded_actions():
     ep = plan.Episode("ours", goal, cfg, np.random.default_rng([0, 0]), plan.Learned(train.load_model(cfg.checkpoint)),
                       plan.ActionRenderer())
     steps = ep.run()
-    recorded = [[2.0, -1.2325122074259116, -0.22844616538292895, -0.1, 1.9109469034615385, 0.06617396161459521,
-                 0.1663345974457614, 0.24079879300902485],
-                [0.0, 0.5954726790620072, -0.17735286331919883, -0.1, 1.8047619276071174, 0.36236739802983153, 1.0,
-                 0.490126718207609]]
+    recorded = [[2.0, -1.0920476481366126, -0.22205934534629612, -0.1, 2.0181012656683976, 0.053896808771574545,
+                 0.08060384393867662, 0.34700116851994967],
+                [0.0, 0.6795061749166036, -0.07741819071202218, -0.1, 1.5358686461030047, 0.3717856467682974,
+                 0.6529575039102368, 0.6280458085891147]]
     assert [s["action"].tolist() for s in steps] == recorded and [s["goal_object"] for s in steps] == [0, 1]
 
 
