@@ -30,6 +30,7 @@ placed so far, D object size.  An action is 8 numbers (shape id, x, y, z, yaw, r
 """
 from __future__ import annotations
 
+import multiprocessing
 import os
 import sys
 import time
@@ -598,8 +599,7 @@ class RenderProcess:
     CHUNK = 100  # samples per hand-over: small enough that the first chunk's wait is short
 
     def __init__(self):
-        import multiprocessing as mp
-        ctx = mp.get_context("spawn")  # a fresh interpreter: its own GL context, nothing forked
+        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: its own GL context, nothing forked
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_render_worker, args=(child,), daemon=True)
         self.proc.start()
@@ -778,19 +778,20 @@ class Episode:
     def run(self, on_step=None, **hooks) -> list[dict]:
         if isinstance(self.renderer, RenderProcess) and not self.oracle:  # lines 6 and 8 overlapped, same values
             hooks.setdefault("embed", lambda a: self.renderer.encode(a, self.percept))
+        S_goal = self.S_goal()
         if self.cfg.extra_terms and not self.oracle:  # beyond Algorithm 1: Sec. 4.4's pixel terms in d_m
-            S = self.S_goal()
             hooks.setdefault("extra_cost", pixel_terms(lambda O: self.learned.model.render(O, None),
-                                                       self.percept(S[None])[0], S, self.cfg.w_obs, self.cfg.w_move,
-                                                       self.cfg.extra_frac))
-        return algorithm1(self.S_goal(), self.percept, self.physics_new, self.observe, self.segment_placed,
+                                                       self.percept(S_goal[None])[0], S_goal, self.cfg.w_obs,
+                                                       self.cfg.w_move, self.cfg.extra_frac))
+        return algorithm1(S_goal, self.percept, self.physics_new, self.observe, self.segment_placed,
                           self.execute, self.search, on_step, **hooks)
 
 
 def oracle_world(placed: list[Block], shadows: bool = False) -> World:
     """The oracles' simulator: room for the placed blocks and one more block of any shape, and no
     more, since every parked body still costs MuJoCo collision checks (results/NOTES.md: a drop
-    onto 3 placed blocks took 20.7 ms in scene_world(5)'s 16 bodies).  Cached in ``data.WORLDS``.
+    onto 3 placed blocks, 21.7 CPU ms in scene_world(5)'s 16 bodies, 13.0 in this world's 7).
+    Cached in ``data.WORLDS``.
 
     >>> w = oracle_world([Block("cube", [0, 0, 0])]); sorted(w.capacity.values())
     [1, 1, 2]

@@ -37,10 +37,11 @@ lines 6-8, and the cost of a sample is
 
     d_m = ||o_goal - o_bar||_2 + c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
 
-with L2 the mean squared pixel error (plan.pixel_terms, shared with plan.py's --extra-terms), c the mean distance between the goal's object vectors (so
+with L2 the mean squared pixel error, c the mean distance between the goal's object vectors (so
 the weights do not depend on the model's scale), s_goal the observed segment of the nearest goal object
 (the paper: "a pixelwise L2 distance between the observed and rendered object segments and
-between the rendered object segments before and after use of the physics module").
+between the rendered object segments before and after use of the physics module"); the terms are
+``plan.pixel_terms``, which plan.py's ``--extra-terms`` also uses.
 f_render costs ~8 ms a sample here (paper-size model, one thread), so the two pixel terms are
 rendered only for the best ``extra_frac`` (25%) of each CEM batch by object distance; the others
 get the batch's largest pixel term (they are far from being elites anyway).

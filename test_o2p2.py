@@ -664,6 +664,8 @@ def test_extra_terms_add_a_nonnegative_pixel_cost_to_d_m():
     gap = d[True] - d[False]  # the same 40 uniform samples, scored with and without the pixel terms
     assert (gap >= 0).all() and (gap > 0).all()  # every sample pays c * (w_obs L2 + w_move L2) > 0
     assert np.isclose(gap, gap.max(), rtol=1e-6).sum() >= 20 and gap.min() < gap.max()  # the best half rendered; the rest get the largest
+
+
 # -- the oracle builds a one-block goal -------------------------------------------------------------
 def test_oracle_objects_builds_a_one_block_goal():
     goal = {"id": "one", "blocks": [Block("cube", [0.6, -0.25, -0.1], data.yaw_quat(0.3), [0.9, 0.3, 0.1])],
