@@ -464,9 +464,15 @@ def random_yaw(shape: str, rng: np.random.Generator) -> np.ndarray:
     return yaw_quat(0.0 if shape == "horizontal_rectangle" else rng.uniform(0, np.pi))
 
 
-def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4) -> dict:
+def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4, off_support: float = 0.0) -> dict:
     """Sample one (I0, I1) pair; ``world`` needs capacity for K blocks of every shape.
-    Returns unpadded arrays (N = number of blocks, held block first) and a few counters."""
+    Returns unpadded arrays (N = number of blocks, held block first) and a few counters.
+
+    ``off_support`` (not in the paper; 0 keeps the original sampling, draw for draw): the share of
+    held blocks put above a resting block but shifted sideways off its centre, |dx| ~ U[0.3, 1.0],
+    dy ~ U[-0.25, 0.25], so that some tip or slide off their support and some stay.  Planning
+    places blocks like that (an upper block before one of its two supports); the original rule
+    drops either straight above a block's centre or at random, where few land on an edge."""
     n_rest = int(rng.integers(1, max_resting + 1))
     shapes = [SHAPES[i] for i in rng.integers(0, 3, n_rest + 1)]  # shapes[0] is the held block
     rest = [Block(s, [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0), float(z)], random_yaw(s, rng), random_rgb(rng))
@@ -477,7 +483,11 @@ def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4) ->
     steps_rest = world.settle(max_steps=2000)
     settled = world.blocks()
     for tries in range(1, 101):
-        if rng.random() < 0.5:  # above an existing block
+        if off_support > 0 and rng.random() < off_support:  # above a block, off its centre (not in the paper)
+            b = settled[1 + int(rng.integers(n_rest))]
+            dx = rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 1.0)
+            pos = [b.pos[0] + dx, b.pos[1] + rng.uniform(-0.25, 0.25), b.pos[2] + 0.8 + rng.uniform(0.0, 0.4)]
+        elif rng.random() < 0.5:  # above an existing block
             b = settled[1 + int(rng.integers(n_rest))]
             # differs from the original (z = b.z + U(0.4, 0.8), which always overlaps and is resampled):
             # the 0.4-0.8 gap is measured from b's centre to the held block's bottom face plus 0.4.
@@ -530,11 +540,13 @@ class DataConfig:
     "pairs per shard file, at most: a small job is cut into one shard per worker (a dataset keeps the shard size it was started with)"
     shadows: bool = False
     "render shadow maps (the goal images have them; far slower per frame: results/NOTES.md gives the cost)"
+    off_support: float = 0.0
+    "share of held blocks placed above a resting block but off its centre, to tip or slide off (not in the paper; 0 = the original sampling)"
 
 
 DATA_PRESETS = {"tiny": dict(n=1024, out="data/tiny", shard=256), "paper": dict(n=60000, out="data/train")}
-_STORED = ("n", "seed", "shard", "shadows")  # config fields written to config.json
-_DEFINING = ("n", "seed", "shadows")  # those that define the data (the shard size is only its layout)
+_STORED = ("n", "seed", "shard", "shadows", "off_support")  # config fields written to config.json
+_DEFINING = ("n", "seed", "shadows", "off_support")  # those that define the data (the shard size is only its layout)
 
 
 def _gen_shard(args) -> tuple[int, float, int]:
@@ -543,7 +555,7 @@ def _gen_shard(args) -> tuple[int, float, int]:
     lo, hi = idx * cfg.shard, min((idx + 1) * cfg.shard, cfg.n)
     pairs, steps = [], 0
     for i in range(lo, hi):
-        p = sample_pair(world, np.random.default_rng([cfg.seed, i]))
+        p = sample_pair(world, np.random.default_rng([cfg.seed, i]), off_support=cfg.off_support)
         steps += p["steps"]
         pairs.append(pad_pair(p))
     arrays = {k: np.stack([p[k] for p in pairs]) for k in pairs[0]}
@@ -573,9 +585,11 @@ def generate(cfg: DataConfig) -> None:
         raise UserError(f"--n must be a positive number of pairs, got {cfg.n}")
     if cfg.shard <= 0 or cfg.workers <= 0:
         raise UserError("--shard and --workers must be positive")
+    if not 0.0 <= cfg.off_support <= 1.0:
+        raise UserError(f"--off-support is a share of the pairs, in [0, 1]; got {cfg.off_support}")
     out = Path(cfg.out)
     if (out / "config.json").exists():  # resume: the data is the stored one, in the stored shard size
-        old = json.loads((out / "config.json").read_text())
+        old = {"off_support": 0.0, **json.loads((out / "config.json").read_text())}  # older folders: the original sampling
         if old.get("n") < cfg.n and all(old.get(k) == getattr(cfg, k) for k in _DEFINING if k != "n"):
             # pair i depends on (seed, i) alone, so a dataset grows by adding pairs n_old .. n-1
             last = shard_paths(dataclasses.replace(cfg, n=old["n"], shard=old["shard"]))[-1]

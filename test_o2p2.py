@@ -144,6 +144,20 @@ def test_generation_resumes_and_rejects_bad_input(tmp_path):
         data.load_dataset(out)
 
 
+def test_off_support_drops_sit_beside_a_block_centre_and_zero_keeps_the_original_draws(tmp_path):
+    w = data.World(data.K)
+    a = data.sample_pair(w, np.random.default_rng([0, 3]))
+    b = data.sample_pair(w, np.random.default_rng([0, 3]), off_support=0.0)
+    np.testing.assert_array_equal(a["I1"], b["I1"])  # the flag off draws exactly what the original rule drew
+    for i in range(3):
+        p = data.sample_pair(w, np.random.default_rng([1, i]), off_support=1.0)
+        h = p["S0"][0].pos  # the held block where it was let go
+        assert any(0.3 <= abs(h[0] - r.pos[0]) <= 1.0 and abs(h[1] - r.pos[1]) <= 0.25 and 0.8 <= h[2] - r.pos[2] <= 1.2
+                   for r in p["S0"][1:]), (h, [r.pos for r in p["S0"][1:]])
+    rc, log = run("data.py", "--n", "4", "--off-support", "2", "--out", str(tmp_path / "o"))
+    assert rc == 2 and "--off-support is a share" in log and "Traceback" not in log
+
+
 def test_random_goal_takes_its_shapes_and_leaves_the_world_cache_whole():
     g = data.random_goal(np.random.default_rng(3), 3, shapes=("cube", "horizontal_rectangle"))
     assert {b.shape for b in g["blocks"]} <= {"cube", "horizontal_rectangle"} and len(g["blocks"]) == 3
@@ -369,6 +383,12 @@ def test_an_incomplete_dataset_says_how_many_pairs_and_how_to_resume(tiny_data, 
     (part / first.name).write_bytes(first.read_bytes())
     with pytest.raises(UserError, match=r"holds 24 of its 48 pairs.*resume it with `python data.py --out"):
         data.load_dataset(part)
+
+
+def test_extra_data_joins_the_training_split_and_leaves_the_held_out_pairs(tiny_data):
+    alone, both = train.Pairs(str(tiny_data)), train.Pairs(str(tiny_data), extra=str(tiny_data))
+    assert both.n == 2 * alone.n
+    np.testing.assert_array_equal(both.I1[-5:], alone.I1[-5:])  # the last pairs, held out, are --data's own
 
 
 def test_train_bad_input_is_one_clear_line(tmp_path):

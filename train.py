@@ -128,6 +128,8 @@ class TrainConfig:
     "minutes of training between candidate snapshots (float16 weights in OUT/snapshots/, for choosing by planning); 0 = none"
     eval_every: int = 500
     "steps between held-out evaluations (logged to metrics.jsonl; best.pt keeps the best)"
+    extra_data: str = ""
+    "another dataset folder whose pairs join the training split only (e.g. data.py --off-support 0.5); held-out pairs stay --data's"
     init: str = ""
     "start a new run from these weights (e.g. results/o2p2_medium.pt) with a new optimiser; ignored when OUT already holds ckpt.pt (that run resumes)"
     probe: str = ""
@@ -352,8 +354,13 @@ def autocast(device, precision: str):
 class Pairs:
     """The dataset as uint8/bool arrays; ``batch(idx)`` gives the model's float tensors."""
 
-    def __init__(self, folder: str):
+    def __init__(self, folder: str, extra: str = ""):
         d = data.load_dataset(folder)
+        if extra:  # --extra-data goes first, so the held-out pairs stay the last ones of ``folder``
+            e = data.load_dataset(extra)
+            if ("M1" in e) != ("M1" in d):
+                raise UserError(f"{extra} and {folder} differ in whether they store M1 masks: regenerate the older one")
+            d = {k: np.concatenate([e[k], d[k]]) for k in d}
         self.folder = folder
         self.I0, self.I1, self.M0, self.valid = d["I0"], d["I1"], d["M0"], d["valid"]
         self.M1 = d.get("M1")  # the masks of I1: the probes need them
@@ -587,7 +594,7 @@ def train(cfg: TrainConfig) -> dict:
     if not (Path(cfg.data) / "config.json").exists() and cfg.make_data:
         print(f"no dataset at {cfg.data}: generating it (data.py --tiny)")
         data.generate(data.DataConfig(**{**data.DATA_PRESETS["tiny"], "out": cfg.data, "seed": cfg.seed}))
-    pairs = Pairs(cfg.data)
+    pairs = Pairs(cfg.data, cfg.extra_data)
     if pairs.n <= cfg.heldout:
         raise UserError(f"{cfg.data} has {pairs.n} pairs, not more than --heldout {cfg.heldout}")
     train_idx, held_idx = np.arange(pairs.n - cfg.heldout), np.arange(pairs.n - cfg.heldout, pairs.n)
