@@ -40,3 +40,18 @@ def score(ep: plan.Episode, a: np.ndarray, O_left: torch.Tensor) -> tuple[torch.
     (M,), indices into O_left (R, D)."""
     O_curr = ep.percept(ep.segment_placed()[None])[0]  # 3 and 8: the placed blocks, encoded   (n, D)
     return plan.score_actions(a, ep.observe, ep.percept, ep.physics_new, O_curr, O_left)[2:]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0,1' -> [0, 1]; anything else is one clear line.
+
+    >>> parse_seeds("0, 1")
+    [0, 1]
+    """
+    try:
+        seeds = [int(s) for s in text.split(",")]
+    except ValueError:
+        raise UserError(f"--seeds {text!r}: give comma-separated integers, e.g. --seeds 0,1")
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds {text!r} repeats a seed: give each once, e.g. --seeds 0,1")
+    return seeds

@@ -28,6 +28,7 @@ import numpy as np
 import data
 import plan
 from data import Block, UserError
+from experiments.common import parse_seeds
 from sawyer_sim import PICKABLE, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, segment
 
 
@@ -252,21 +253,6 @@ def label_image(masks: np.ndarray) -> np.ndarray:
     for k, m in enumerate(masks):
         img[m] = palette[k % len(palette)]
     return img
-
-
-def parse_seeds(text: str) -> list[int]:
-    """'0,1' -> [0, 1]; anything else is one clear line.
-
-    >>> parse_seeds("0, 1")
-    [0, 1]
-    """
-    try:
-        seeds = [int(s) for s in text.split(",")]
-    except ValueError:
-        raise UserError(f"--seeds {text!r}: give comma-separated integers, e.g. --seeds 0,1")
-    if len(set(seeds)) != len(seeds):
-        raise UserError(f"--seeds {text!r} repeats a seed: give each once, e.g. --seeds 0,1")
-    return seeds
 
 
 def evaluate_seeds(cfg: SawyerEvalConfig) -> dict:

@@ -209,3 +209,19 @@ def test_every_config_prints_its_help(capsys):
             data.cli(cls, {}, ["--help"])
         assert e.value.code == 0, cls
         assert "--seed" in capsys.readouterr().out or cls in (compare_goals.CompareConfig, bench_train.BenchConfig)
+
+
+def test_validate_builds_once_per_seed_and_prints_the_mean(tmp_path, capsys):
+    from experiments import validate
+    root = Path(__file__).resolve().parent.parent
+    args = [str(root / "results/o2p2_medium.pt"), "--goals", str(root / "goals"), "--limit", "1", "--iters", "1",
+            "--samples", "8", "--out", str(tmp_path)]
+    validate.main(args + ["--seeds", "0,1"])
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("validation")]
+    assert len(lines) == 3 and "seed 0  built" in lines[0] and "seed 1  built" in lines[1], lines
+    assert "over seeds 0,1 (" in lines[2], lines
+    rows = [json.loads(l) for l in (tmp_path / "validation.jsonl").read_text().splitlines()]
+    assert [r["seed"] for r in rows] == [0, 1] and all(r["n"] == 3 for r in rows)  # one goal of each of the 3 sets
+    assert (tmp_path / "o2p2_medium").is_dir() and (tmp_path / "o2p2_medium_seed1").is_dir()
+    with pytest.raises(data.UserError, match="repeats a seed"):
+        validate.main(args + ["--seeds", "0,0"])

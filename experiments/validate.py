@@ -7,7 +7,11 @@ Table 1 uses goals 0-9 of those sets and all of bridge, double-bridge and spike,
 here leaves Table 1 for the final report.  Each checkpoint builds them with Ours (Algorithm 1,
 Sec. 2.5) with one CEM of 3 x 300 (``--action-range`` train by default), and one line is printed per checkpoint:
 
-    validation CKPT  built n/60  pyramid a/20  stacked b/20  three-shapes c/20  order-error builds k/60  s/action t
+    validation CKPT  seed s  built n/60  pyramid a/20  stacked b/20  three-shapes c/20  order-error builds k/60  s/action t
+
+The search's own randomness moves the count by several goals (the shipped model builds 26, 18 and
+21 of the 60 with seeds 0, 1 and 2), so compare candidates over ``--seeds 0,1,2``: a last line then gives
+``validation CKPT  mean m/60 over seeds 0,1,2 (a/60, b/60, c/60)``.
 
 ``order-error builds`` counts builds with a step aimed at a goal block whose support no earlier step
 aimed at (experiments/closed_loop.py).  The lines are also appended to OUT/validation.jsonl.
@@ -22,6 +26,7 @@ from pathlib import Path
 import data
 import plan
 from experiments import closed_loop
+from experiments.common import parse_seeds
 
 SETS = ("pyramid", "stacked", "three-shapes")
 
@@ -43,8 +48,8 @@ class ValidateConfig:
     "samples per CEM iteration (plan.py's default)"
     threads: int = 1
     "torch CPU threads"
-    seed: int = 0
-    "goal j is planned with numpy Generator([seed, j])"
+    seeds: str = "0"
+    "search seeds, comma-separated: goal j is planned with numpy Generator([seed, j]) once per seed, and a last line gives the mean"
     action_range: str = "train"
     "plan.py's --action-range, the same for every candidate"
     extra_terms: bool = False
@@ -65,13 +70,13 @@ def validation_goals(cfg: ValidateConfig) -> Path:
     return folder
 
 
-def validate(cfg: ValidateConfig, checkpoint: str) -> dict:
+def validate(cfg: ValidateConfig, checkpoint: str, seed: int = 0) -> dict:
     c = Path(checkpoint)
     name = f"{c.parent.parent.name}_{c.stem}" if c.parent.name == "snapshots" else c.stem  # RUN_stepN_Mmin
-    out = Path(cfg.out) / (name + ("_extra" if cfg.extra_terms else ""))
+    out = Path(cfg.out) / (name + ("_extra" if cfg.extra_terms else "") + (f"_seed{seed}" if seed else ""))
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
-                   threads=cfg.threads, seed=cfg.seed, search="cem", action_range=cfg.action_range,
+                   threads=cfg.threads, seed=seed, search="cem", action_range=cfg.action_range,
                    extra_terms=cfg.extra_terms)  # fixed, so candidates compare
     summary = plan.run(pcfg, quiet=True)
     s = closed_loop.shares(closed_loop.load_records(out))
@@ -79,8 +84,8 @@ def validate(cfg: ValidateConfig, checkpoint: str) -> dict:
                per_set={k: sum(v) for k, v in summary["per_set"].items()},
                order_error_builds=s["builds_with_order_error"], first_error=s["first_error"],
                seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], action_range=cfg.action_range,
-               extra_terms=cfg.extra_terms)
-    print(f"validation {checkpoint}  built {res['built']}/{res['n']}  "
+               extra_terms=cfg.extra_terms, seed=seed)
+    print(f"validation {checkpoint}  seed {seed}  built {res['built']}/{res['n']}  "
           + "  ".join(f"{k} {res['per_set'].get(k, 0)}/{cfg.limit}" for k in SETS)
           + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}"
           + f"  range {cfg.action_range}" + ("  extra-terms" if cfg.extra_terms else ""),
@@ -96,8 +101,13 @@ def main(argv=None):
     cfg = data.cli(ValidateConfig, {}, [a for a in argv if a not in ckpts], description=__doc__.split("\n")[0])
     if not ckpts:
         raise data.UserError("name one or more checkpoints (.pt), e.g. results/o2p2_medium.pt")
+    seeds = parse_seeds(cfg.seeds)
     for c in ckpts:
-        validate(cfg, c)
+        runs = [validate(cfg, c, s) for s in seeds]
+        built, n = [r["built"] for r in runs], runs[0]["n"]
+        if len(seeds) > 1:
+            print(f"validation {c}  mean {sum(built) / len(built):.1f}/{n} over seeds {cfg.seeds} "
+                  f"({', '.join(f'{b}/{n}' for b in built)})", flush=True)
 
 
 if __name__ == "__main__":
