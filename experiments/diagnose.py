@@ -3,10 +3,13 @@ fails: perception, physics or the search of Algorithm 1 (Sec. 2.5)?  Teacher-for
 rebuilt bottom-up from its true blocks, and each step is scored with plan.py's lines 6-12.
 
     python -m experiments.diagnose --goals goals --limit 2     # 2 goals of every set; last line: the shares
+    python -m experiments.diagnose --goals goals --limit 10 --scan-x   # and how precisely each block must land
 
 Writes OUT/diagnose.json (default runs/plan/diagnose; ``--out results`` refreshes the committed
 one) with every step and the config, and prints ``diagnose --search S steps N  perception ..%  physics ..%
-sampling ..%  model ..%  best_action_ok ..%``.
+sampling ..%  model ..%  best_action_ok ..%``.  With ``--scan-x``, one line per set first: how often
+the x where the model puts a block (its own goal object's d, everything else true) lies inside
+the x range where MuJoCo lets the block and those below it stay (``scan_x``).
 """
 from __future__ import annotations
 
@@ -32,6 +35,8 @@ class DiagnoseConfig(plan.PlanConfig):
     "diagnose at most this many goals per set (0 = all)"
     out: str = ""
     "output folder for diagnose.json (default runs/plan/diagnose)"
+    scan_x: bool = False
+    "also scan the true action's x over +-0.6: where the model puts each block, against where the simulator lets it stay"
 
 
 def search(ep: Episode, O_left: torch.Tensor, dist: ActionDist, rng: np.random.Generator, cfg) -> dict:
@@ -50,6 +55,53 @@ def search(ep: Episode, O_left: torch.Tensor, dist: ActionDist, rng: np.random.G
                         cfg.restarts)
     a, d = np.concatenate([x for x, _ in seen]), np.concatenate([y for _, y in seen])
     return dict(x=a[int(np.argmin(d))], cost=float(d.min()))
+
+
+SCAN = np.round(np.linspace(-0.6, 0.6, 25), 2)  # offsets in x of the x-scan, 0.05 apart
+
+
+def scan_x(ep: Episode, blocks: list, order: list, t: int, o_goal: torch.Tensor, cfg) -> dict:
+    """Step t of a teacher-forced rebuild (the true blocks order[:t] placed): the true action of
+    block order[t] moved by each offset in SCAN along x.  ``model``: the offset whose d (lines
+    6-12, to this block's own goal object ``o_goal`` (1, D)) is lowest.  ``tolerance``: the offsets
+    around 0 at which MuJoCo leaves this block and every placed one within the metric's threshold
+    of its goal pose (a block that tips, or knocks one down, fails).  An offset of 0 is the true
+    action, so the tolerance holds it unless the true pose itself is not stable."""
+    a = np.repeat(data.true_action(blocks[order[t]])[None], len(SCAN), 0)  # (S, 8)
+    a[:, plan.A_X] += SCAN
+    d = common.score(ep, a, o_goal)[0].numpy()  # (S,)
+    ok = []
+    for a_s in a:
+        after = ep.world.drop(ep.placed, action_block(a_s), cfg.settle_steps)
+        ok.append(all(b.shape == blocks[i].shape and block_error(blocks[i], b) < cfg.threshold
+                      for i, b in zip(order[: t + 1], after)))
+    zero = len(SCAN) // 2
+    lo = hi = zero
+    if ok[zero]:
+        while lo > 0 and ok[lo - 1]:
+            lo -= 1
+        while hi < len(SCAN) - 1 and ok[hi + 1]:
+            hi += 1
+    m = float(SCAN[int(np.argmin(d))])
+    return dict(model_offset=m, tol_lo=float(SCAN[lo]) if ok[zero] else None, tol_hi=float(SCAN[hi]) if ok[zero] else None,
+                within=bool(ok[zero] and SCAN[lo] <= m <= SCAN[hi]))
+
+
+def scan_summary(rows: list[dict]) -> dict:
+    """Per set: steps, the share whose model offset lies inside the tolerance, the median
+    tolerance width and the median |model offset|.
+
+    >>> scan_summary([dict(set="s", scan=dict(model_offset=0.1, tol_lo=-0.1, tol_hi=0.2, within=True))])["s"]
+    {'steps': 1, 'within': 1.0, 'tolerance_width': 0.3, 'abs_model_offset': 0.1}
+    """
+    out = {}
+    for name in dict.fromkeys(r["set"] for r in rows):
+        sc = [r["scan"] for r in rows if r["set"] == name]
+        width = [x["tol_hi"] - x["tol_lo"] if x["tol_lo"] is not None else 0.0 for x in sc]
+        out[name] = dict(steps=len(sc), within=round(float(np.mean([x["within"] for x in sc])), 3),
+                         tolerance_width=round(float(np.median(width)), 3),
+                         abs_model_offset=round(float(np.median([abs(x["model_offset"]) for x in sc])), 3))
+    return out
 
 
 def diagnose(cfg: DiagnoseConfig) -> dict:
@@ -91,6 +143,8 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
                 ok = any(b.shape == built.shape and block_error(b, built) < cfg.threshold for b in (blocks[i] for i in left))
                 rows.append(dict(set=set_dir.name, id=goal["id"], step=t, d_true=float(d_true[0]), d_best=best["cost"],
                                  perception_ok=bool(g_true_np[0] == k), physics_ok=bool(g_true[0] == k), best_ok=bool(ok)))
+                if cfg.scan_x:
+                    rows[-1]["scan"] = scan_x(ours, blocks, order, t, O_goal[[k]], cfg)
     renderer.close()
     n = max(len(rows), 1)
     blame = dict(
@@ -99,9 +153,14 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
         sampling=sum(r["d_best"] > r["d_true"] for r in rows) / n,
         model=sum(r["d_best"] <= r["d_true"] and not r["best_ok"] for r in rows) / n,
         best_action_ok=sum(r["best_ok"] for r in rows) / n)
+    scan = scan_summary(rows) if cfg.scan_x else None
     out = Path(cfg.out or "runs/plan/diagnose")
-    data.write_json(out / "diagnose.json", dict(blame=blame, search=cfg.search, steps=rows, config=asdict(cfg)))
+    data.write_json(out / "diagnose.json", dict(blame=blame, search=cfg.search, steps=rows, config=asdict(cfg),
+                                                **({"scan_x": scan} if scan else {})))
     print(f"wrote {out / 'diagnose.json'}")
+    for name, v in (scan or {}).items():
+        print(f"x-scan {name:<14s} steps {v['steps']:3d}  model within tolerance {100 * v['within']:.0f}%  "
+              f"tolerance width {v['tolerance_width']:.2f}  |model offset| {v['abs_model_offset']:.2f}")
     print(f"diagnose --search {cfg.search} steps {len(rows)}  " + "  ".join(f"{k} {100 * v:.0f}%" for k, v in blame.items()))
     return blame
 

@@ -83,9 +83,13 @@ def test_diagnose_with_the_shipped_model_blames_neither_perception_nor_physics(t
     """With the shipped weights, the true action of every step of bridge/0 is nearest its own goal
     object, without f_physics and with it (README, section 3)."""
     cfg = diagnose.DiagnoseConfig(goals=str(GOALS / "bridge"), limit=1, iters=1, samples=8, threads=1,
-                                  out=str(tmp_path / "diag"))
+                                  out=str(tmp_path / "diag"), scan_x=True)
     blame = diagnose.diagnose(cfg)
-    steps = json.loads((tmp_path / "diag/diagnose.json").read_text())["steps"]
+    saved = json.loads((tmp_path / "diag/diagnose.json").read_text())
+    steps = saved["steps"]
+    # the x-scan: offset 0 is the true action, which rebuilds the goal, so every tolerance holds 0
+    assert all(s["scan"]["tol_lo"] is not None and s["scan"]["tol_lo"] <= 0 <= s["scan"]["tol_hi"] for s in steps), steps
+    assert saved["scan_x"]["bridge"]["steps"] == 5
     assert [s["step"] for s in steps] == [0, 1, 2, 3, 4]  # one per goal block, bottom up
     assert all(s["d_true"] > 0 for s in steps)  # our render of a true action is not the goal png's pixels
     assert all(s["perception_ok"] and s["physics_ok"] for s in steps), steps
