@@ -131,6 +131,8 @@ class SawyerConfig:
     "segmentation step 3: fill each segment with its mean colour"
     edge_aware: bool = True
     "segmentation step 2: pixels on a colour edge do not link (off: neighbours link across the blended pixels between blocks)"
+    absorb_thin: bool = True
+    "segmentation step 2: a component with no interior pixel (a 1-2 pixel rim along a block's edge) joins the neighbour it borders most"
     layer_cut: bool = False
     "beyond the paper: also split segments at the image rows where the block layers (0.8 high) meet; never for the held-block views"
     oracle_masks: bool = False
@@ -177,6 +179,7 @@ class SegConfig:
     edge_aware: bool = True  # step 2: pixels on a colour edge do not link (False: every similar neighbour links)
     edge_tol: float = 0.05  # a pixel is on a colour edge when its opposite neighbours' chromaticity differs by more
     merge_tol: float = 0.04  # then touching components whose mean chromaticities differ by less link (edge_aware only)
+    absorb_thin: bool = True  # then components with no interior pixel (a 1-2 pixel rim) join the neighbour they border most
     layer_rows: tuple = ()  # beyond the paper (--layer-cut): image rows where the block layers meet; () = no cut
 
 
@@ -258,8 +261,34 @@ def merge_similar(idx: np.ndarray, chroma: np.ndarray, merge_tol: float) -> np.n
         idx[idx > j] -= 1
 
 
+def absorb_thin(idx: np.ndarray) -> np.ndarray:
+    """Components with no interior pixel (none whose 4 neighbours are all in it: a line 1-2 pixels
+    wide, such as the blended rim along a block's edge) join the touching component they share the
+    most border with, or are dropped if none touches.  idx (H, W) component of each pixel (-1: none)
+    -> idx relabelled 0..K'-1.
+
+    >>> idx = np.full((5, 6), -1); idx[:, :4] = 0; idx[:, 4] = 1   # a 5 x 4 block and a 1-pixel rim
+    >>> absorb_thin(idx)[:, 4].tolist()
+    [0, 0, 0, 0, 0]
+    """
+    idx = idx.copy()
+    pad = np.pad(idx, 1, constant_values=-1)
+    nbrs = [pad[1 + dy:1 + dy + idx.shape[0], 1 + dx:1 + dx + idx.shape[1]] for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0))]
+    interior = (idx >= 0) & np.logical_and.reduce([n == idx for n in nbrs])  # (H, W)
+    for k in range(idx.max() + 1):
+        m = idx == k
+        if not m.any() or interior[m].any():
+            continue
+        border = np.concatenate([n[m] for n in nbrs])
+        border = border[(border >= 0) & (border != k)]
+        idx[m] = np.bincount(border).argmax() if len(border) else -1
+    ids = np.unique(idx[idx >= 0])
+    return np.where(idx >= 0, np.searchsorted(ids, idx), -1)
+
+
 def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.08, min_pixels: int = 20,
-               edge_aware: bool = True, edge_tol: float = 0.05, merge_tol: float = 0.04) -> np.ndarray:
+               edge_aware: bool = True, edge_tol: float = 0.05, merge_tol: float = 0.04,
+               thin: bool = True) -> np.ndarray:
     """Connected components of ``keep`` (4-neighbours), two neighbours linked when their
     chromaticity rgb / (r + g + b) differs by less than ``chroma_tol`` (max over channels).
     With ``edge_aware``, pixels on a colour edge (``colour_edges``) do not link; afterwards each
@@ -306,7 +335,9 @@ def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.08, min_
                         pending[:-1] & pending[1:] & near(chroma[:-1], chroma[1:]))
             idx[pending] = K + np.unique(lab[pending], return_inverse=True)[1]
         idx = merge_similar(idx, chroma, merge_tol)
-    counts = np.bincount(idx[keep], minlength=1) if keep.any() else np.zeros(0, int)
+    if thin:
+        idx = absorb_thin(idx)
+    counts = np.bincount(idx[keep & (idx >= 0)], minlength=1) if keep.any() else np.zeros(0, int)
     order = [k for k in np.argsort(-counts, kind="stable") if counts[k] >= min_pixels]
     return np.stack([idx == k for k in order]) if order else np.zeros((0, H, W), bool)
 
@@ -399,7 +430,7 @@ def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None,
         masks = masks[masks.sum((1, 2)) >= seg.min_pixels]
     else:
         masks = components(img, colour_filter(img, seg.sat_min, seg.val_min), seg.chroma_tol, seg.min_pixels,
-                           seg.edge_aware, seg.edge_tol, seg.merge_tol)
+                           seg.edge_aware, seg.edge_tol, seg.merge_tol, seg.absorb_thin)
         masks = layer_cut(masks, seg.layer_rows, seg.min_pixels)
     if not len(masks):
         return np.zeros((0, data.IMG, data.IMG, 3), np.uint8), masks
@@ -570,7 +601,8 @@ class Builder:
         self.model = model
         self.learned = plan.Learned(model, physics=True)
         self.world = SawyerWorld(6)
-        self.seg_held = SegConfig(mean_fill=cfg.mean_fill, nn_masks=cfg.nn_masks, edge_aware=cfg.edge_aware)  # held blocks hang at any height: no layer cut
+        self.seg_held = SegConfig(mean_fill=cfg.mean_fill, nn_masks=cfg.nn_masks, edge_aware=cfg.edge_aware,
+                                  absorb_thin=cfg.absorb_thin)  # held blocks hang at any height: no layer cut
         self.seg = replace(self.seg_held, layer_rows=tuple(self.world.layer_rows()) if cfg.layer_cut else ())
         self.index = MaskIndex(f"data/sawyer_masks_{cfg.mask_pairs}", cfg.mask_pairs, quiet=quiet) if cfg.nn_masks else None
         self.embedder, self.embed_loss = None, []

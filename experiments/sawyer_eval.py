@@ -207,7 +207,7 @@ def probe_segments(cfg: SawyerEvalConfig) -> dict:
                         f"`python -m experiments.sawyer_eval --make-goals --goals {cfg.goals}`")
     t0 = time.time()
     w = SawyerWorld(6)
-    seg = SegConfig(mean_fill=False, nn_masks=False, edge_aware=cfg.edge_aware)
+    seg = SegConfig(mean_fill=False, nn_masks=False, edge_aware=cfg.edge_aware, absorb_thin=cfg.absorb_thin)
     real = replace(seg, layer_rows=tuple(w.layer_rows("real")) if cfg.layer_cut else ())
     train_cam = replace(seg, layer_rows=tuple(w.layer_rows("cam")) if cfg.layer_cut else ())
     rows, pics = [], []
@@ -237,7 +237,8 @@ def probe_segments(cfg: SawyerEvalConfig) -> dict:
               f"median {s['iou_median']:.2f}, {s['iou_below_half']} below 0.5; {s['merged']} in merged segments, "
               f"{s['missed']} missed", flush=True)
     out = cfg.out or "runs/sawyer/probe"
-    variant = ("edge-aware" if cfg.edge_aware else "plain linking") + (" + layer cut" if cfg.layer_cut else "")
+    variant = (("edge-aware" if cfg.edge_aware else "plain linking") + ("" if cfg.absorb_thin else ", thin rims kept")
+               + (" + layer cut" if cfg.layer_cut else ""))
     data.write_json(out + ".json", dict(variant=variant, summary=summary, views=rows, seconds=time.time() - t0,
                                         config=asdict(cfg)))
     data.write_png(out + ".png", data.image_grid([sum(pics[i:i + 5], []) for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
