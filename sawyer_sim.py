@@ -18,6 +18,9 @@ Segmentation, as the paper's Sec. 4.4 (``segment``):
    neighbouring component afterwards; touching components whose mean chromaticities differ by
    less than ``merge_tol`` then link (the faces of one block).  Without this, the 1-2 blended
    pixels of the 2x downsample chain two touching blocks into one segment in small steps.
+   Last, a component with no interior pixel (the blended rim left along a block's edge) joins
+   the component it borders most (``absorb_thin``, ``--absorb-thin``, on): "of sufficient size"
+   measured by thickness as well as by pixel count.
    Beyond the paper, ``--layer-cut`` (off) also splits segments at the image rows where the
    0.8-high block layers meet (``SawyerWorld.layer_rows``); never for the embedder's held blocks;
 3. every pixel of a segment replaced by the segment's mean colour (``--mean-fill``);
