@@ -96,14 +96,16 @@ def classify_build(r: dict, threshold: float = 0.2) -> dict:
 
 
 def shares(records: list[dict], threshold: float = 0.2) -> dict:
-    """Counts of first-error labels over failed builds, and how many builds hold any out-of-order step."""
+    """Counts of first-error labels over failed builds, how many builds hold any out-of-order step,
+    and how many failed builds end with a block of the wrong shape (``shapes_ok`` false)."""
     labels = Counter(classify_build(r, threshold)["label"] for r in records)
     has_order = [any(out_of_order([Block(**b) for b in r["goal"]], [int(a["goal_object"]) for a in r["actions"]]))
                  for r in records]  # one check per build, shared by both counts below
     failed = len(records) - labels.pop(None, 0)
     return dict(builds=len(records), failed=failed, first_error={k: labels.get(k, 0) for k in LABELS},
                 builds_with_order_error=sum(has_order),
-                built_with_order_error=sum(r["success"] and o for r, o in zip(records, has_order)))
+                built_with_order_error=sum(r["success"] and o for r, o in zip(records, has_order)),
+                failed_with_wrong_shape=sum(not r["success"] and not r.get("shapes_ok", True) for r in records))
 
 
 def load_records(folder) -> list[dict]:
@@ -119,7 +121,8 @@ def line(s: dict) -> str:
     n = max(s["failed"], 1)
     return (f"closed-loop builds {s['builds']}  failed {s['failed']}  first error: "
             + "  ".join(f"{k} {fe[k]} ({100 * fe[k] / n:.0f}%)" for k in LABELS)
-            + f"  |  builds with an out-of-order step {s['builds_with_order_error']}/{s['builds']}")
+            + f"  |  builds with an out-of-order step {s['builds_with_order_error']}/{s['builds']}"
+            + f"  |  failed builds holding a block of the wrong shape {s.get('failed_with_wrong_shape', 0)}/{s['failed']}")
 
 
 def search_of(folder) -> str:
