@@ -35,6 +35,8 @@ Sampling one pair (``sample_pair``)
 - the resting blocks settle (cap 2000 steps) while the held block is kept out of the way.
 - the held block: half the time above a random resting block, otherwise x ~ U[-1.75, 1.75],
   y ~ U[-0.5, 0], z ~ U[0, 3]; resampled until it overlaps nothing.  I0 is rendered now.
+  Beyond the paper, ``--off-support F`` first puts a share F of held blocks above a resting block
+  but 0.3-1.0 off its centre, so that more of them tip or slide off (``sample_pair``).
 - release and settle (cap 1000 steps = 2 s, the original's fixed horizon); I1 is rendered.
 
 Steady state (``World.settle``): every active block's linear and angular speed (|qvel| of its free
