@@ -9,8 +9,8 @@ Sec. 2.5) with one CEM of 3 x 300 (``--action-range`` train by default), and one
 
     validation CKPT  seed s  built n/60  pyramid a/20  stacked b/20  three-shapes c/20  order-error builds k/60  s/action t
 
-The search's own randomness moves the count by several goals (the shipped model builds 26, 18 and
-21 of the 60 with seeds 0, 1 and 2), so compare candidates over ``--seeds 0,1,2``: a last line then gives
+The search's own randomness moves the count by several goals (a model that built 26 of the 60
+with seed 0 built 18 and 21 with seeds 1 and 2), so compare candidates over ``--seeds 0,1,2``: a last line then gives
 ``validation CKPT  mean m/60 over seeds 0,1,2 (a/60, b/60, c/60)``.
 
 ``order-error builds`` counts builds with a step aimed at a goal block whose support no earlier step
