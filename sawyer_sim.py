@@ -291,13 +291,14 @@ def absorb_thin(idx: np.ndarray) -> np.ndarray:
 
 def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.08, min_pixels: int = 20,
                edge_aware: bool = True, edge_tol: float = 0.05, merge_tol: float = 0.04,
-               thin: bool = True) -> np.ndarray:
+               absorb: bool = True) -> np.ndarray:
     """Connected components of ``keep`` (4-neighbours), two neighbours linked when their
     chromaticity rgb / (r + g + b) differs by less than ``chroma_tol`` (max over channels).
     With ``edge_aware``, pixels on a colour edge (``colour_edges``) do not link; afterwards each
     joins the neighbouring component whose mean chromaticity is nearest (repeated until the
     edge bands are filled); edge pixels with no component beside them link among themselves.
     Without it, small steps chain across the blended pixels between two blocks and merge them.
+    With ``absorb``, components with no interior pixel then join a neighbour (``absorb_thin``).
     Components of at least ``min_pixels`` pixels, largest first, as bool (K, H, W).
 
     >>> img = np.zeros((4, 6, 3), np.uint8); img[:, :3] = (200, 30, 30); img[:, 3:] = (30, 30, 200)
@@ -338,7 +339,7 @@ def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.08, min_
                         pending[:-1] & pending[1:] & near(chroma[:-1], chroma[1:]))
             idx[pending] = K + np.unique(lab[pending], return_inverse=True)[1]
         idx = merge_similar(idx, chroma, merge_tol)
-    if thin:
+    if absorb:
         idx = absorb_thin(idx)
     counts = np.bincount(idx[keep & (idx >= 0)], minlength=1) if keep.any() else np.zeros(0, int)
     order = [k for k in np.argsort(-counts, kind="stable") if counts[k] >= min_pixels]

@@ -122,7 +122,7 @@ def line(s: dict) -> str:
     return (f"closed-loop builds {s['builds']}  failed {s['failed']}  first error: "
             + "  ".join(f"{k} {fe[k]} ({100 * fe[k] / n:.0f}%)" for k in LABELS)
             + f"  |  builds with an out-of-order step {s['builds_with_order_error']}/{s['builds']}"
-            + f"  |  failed builds holding a block of the wrong shape {s.get('failed_with_wrong_shape', 0)}/{s['failed']}")
+            + f"  |  failed builds holding a block of the wrong shape {s['failed_with_wrong_shape']}/{s['failed']}")
 
 
 def search_of(folder) -> str:

@@ -75,16 +75,15 @@ def scan_x(ep: Episode, blocks: list, order: list, t: int, o_goal: torch.Tensor,
         after = ep.world.drop(ep.placed, action_block(a_s), cfg.settle_steps)
         ok.append(all(b.shape == blocks[i].shape and block_error(blocks[i], b) < cfg.threshold
                       for i, b in zip(order[: t + 1], after)))
-    zero = len(SCAN) // 2
-    lo = hi = zero
-    if ok[zero]:
-        while lo > 0 and ok[lo - 1]:
-            lo -= 1
-        while hi < len(SCAN) - 1 and ok[hi + 1]:
-            hi += 1
     m = float(SCAN[int(np.argmin(d))])
-    return dict(model_offset=m, tol_lo=float(SCAN[lo]) if ok[zero] else None, tol_hi=float(SCAN[hi]) if ok[zero] else None,
-                within=bool(ok[zero] and SCAN[lo] <= m <= SCAN[hi]))
+    lo = hi = len(SCAN) // 2  # offset 0
+    if not ok[lo]:  # the true pose itself does not stay: no tolerance
+        return dict(model_offset=m, tol_lo=None, tol_hi=None, within=False)
+    while lo > 0 and ok[lo - 1]:
+        lo -= 1
+    while hi < len(SCAN) - 1 and ok[hi + 1]:
+        hi += 1
+    return dict(model_offset=m, tol_lo=float(SCAN[lo]), tol_hi=float(SCAN[hi]), within=bool(SCAN[lo] <= m <= SCAN[hi]))
 
 
 def scan_summary(rows: list[dict]) -> dict:
