@@ -23,6 +23,11 @@ Segmentation, as the paper's Sec. 4.4 (``segment``):
    measured by thickness as well as by pixel count.
    Beyond the paper, ``--layer-cut`` (off) also splits segments at the image rows where the
    0.8-high block layers meet (``SawyerWorld.layer_rows``); never for the embedder's held blocks;
+   then each mask grows by one pixel (4-neighbours, ``grow``, ``--grow``, on; masks may then
+   overlap by that pixel).  Not in the paper's list: our training masks count every pixel that
+   a block covers any part of (``data.visible_masks``, > 0 after the 2x downsample), blended
+   rims included, which the colour filter drops, so a segment without it is one pixel smaller
+   all round than the masks the model learned from;
 3. every pixel of a segment replaced by the segment's mean colour (``--mean-fill``);
 4. each mask replaced by its nearest neighbour in pixel MSE (= Hamming distance for binary masks)
    among the masks of our rendered training set (``MaskIndex``, ``--nn-masks``): masks of
@@ -136,6 +141,8 @@ class SawyerConfig:
     "segmentation step 2: pixels on a colour edge do not link (off: neighbours link across the blended pixels between blocks)"
     absorb_thin: bool = True
     "segmentation step 2: a component with no interior pixel (a 1-2 pixel rim along a block's edge) joins the neighbour it borders most"
+    grow: bool = True
+    "segmentation step 2, last: each mask grows by one pixel, as the training masks count the blended rim (not in the paper's list)"
     layer_cut: bool = False
     "beyond the paper: also split segments at the image rows where the block layers (0.8 high) meet; never for the held-block views"
     oracle_masks: bool = False
@@ -146,6 +153,10 @@ class SawyerConfig:
     "weight of L2(f_render(o_m), f_render(o_bar)) (same units)"
     extra_frac: float = 0.25
     "the pixel terms are rendered for this best fraction (by object distance) of each CEM batch; the rest get the batch's largest value"
+    search: str = "cem"
+    "lines 4-5: cem (the paper's), per-goal (one CEM per goal object left) or restarts, as plan.py's --search"
+    restarts: int = 2
+    "independent CEMs with --search restarts"
     iters: int = 3
     "CEM iterations per action (paper 5)"
     samples: int = 200
@@ -156,8 +167,8 @@ class SawyerConfig:
     "blocks in the embedder's data (half cubes, half rectangles)"
     embed_positions: int = 100
     "poses per block (the paper: 100)"
-    embed_steps: int = 3000
-    "Adam steps (batch 128) of the embedder"
+    embed_steps: int = 12000
+    "Adam steps (batch 128) of the embedder (about 25 s; 3,000 fit worse and 40,000 overfit the ~980 views: README, Sec. 4)"
     embed_seconds: float = 120.0
     "wall-clock cap on the embedder's training"
     mask_pairs: int = 1200
@@ -183,6 +194,7 @@ class SegConfig:
     edge_tol: float = 0.05  # a pixel is on a colour edge when its opposite neighbours' chromaticity differs by more
     merge_tol: float = 0.04  # then touching components whose mean chromaticities differ by less link (edge_aware only)
     absorb_thin: bool = True  # then components with no interior pixel (a 1-2 pixel rim) join the neighbour they border most
+    grow: bool = True  # then each mask grows by one pixel (4-neighbours), as data.visible_masks' rims
     layer_rows: tuple = ()  # beyond the paper (--layer-cut): image rows where the block layers meet; () = no cut
 
 
@@ -374,6 +386,19 @@ def layer_cut(masks: np.ndarray, rows, min_pixels: int = 20) -> np.ndarray:
     return out[np.argsort(-out.sum((1, 2)), kind="stable")]
 
 
+def grow(masks: np.ndarray) -> np.ndarray:
+    """Each mask (K, H, W) grown by one pixel to its 4 neighbours (masks may then overlap): the
+    training masks' rule (``data.visible_masks``) counts the blended rim that the colour filter
+    drops.
+
+    >>> m = np.zeros((1, 3, 3), bool); m[0, 1, 1] = True
+    >>> grow(m)[0].astype(int).tolist()
+    [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
+    """
+    p = np.pad(masks, ((0, 0), (1, 1), (1, 1)))
+    return masks | p[:, :-2, 1:-1] | p[:, 2:, 1:-1] | p[:, 1:-1, :-2] | p[:, 1:-1, 2:]
+
+
 class MaskIndex:
     """Nearest neighbour, in pixel MSE, among the masks of our rendered training set.
 
@@ -439,6 +464,8 @@ def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None,
     if not len(masks):
         return np.zeros((0, data.IMG, data.IMG, 3), np.uint8), masks
     colours = np.stack([img[m].mean(0) for m in masks])  # (K, 3) mean colour inside each raw segment
+    if seg.grow and true_masks is None:
+        masks = grow(masks)  # (K, 64, 64) one pixel wider, as the training masks
     if seg.nn_masks and index is not None:
         masks = index.nearest(masks)
     if seg.mean_fill:
@@ -606,7 +633,7 @@ class Builder:
         self.learned = plan.Learned(model, physics=True)
         self.world = SawyerWorld(6)
         self.seg_held = SegConfig(mean_fill=cfg.mean_fill, nn_masks=cfg.nn_masks, edge_aware=cfg.edge_aware,
-                                  absorb_thin=cfg.absorb_thin)  # held blocks hang at any height: no layer cut
+                                  absorb_thin=cfg.absorb_thin, grow=cfg.grow)  # held blocks hang at any height: no layer cut
         self.seg = replace(self.seg_held, layer_rows=tuple(self.world.layer_rows()) if cfg.layer_cut else ())
         self.index = MaskIndex(f"data/sawyer_masks_{cfg.mask_pairs}", cfg.mask_pairs, quiet=quiet) if cfg.nn_masks else None
         self.embedder, self.embed_loss = None, []
@@ -650,8 +677,8 @@ class Builder:
 
         def search(cost_fn):
             t = time.perf_counter()
-            r = plan.cem(cost_fn, CubeRectDist(plan.ActionDist(*action_bounds())), rng, cfg.iters, cfg.samples,
-                         cfg.elite_frac)
+            r = plan.search_actions(cfg.search, cost_fn, cost_fn.R, CubeRectDist(plan.ActionDist(*action_bounds())), rng,
+                                    cfg.iters, cfg.samples, cfg.elite_frac, cfg.restarts)
             plan_s[0] += time.perf_counter() - t
             return r
 

@@ -811,13 +811,16 @@ def test_sawyer_colour_filter_recovers_a_rendered_block(sawyer):
     S, w = sawyer
     w.reset([Block("cube", [0.3, -0.2, -0.1], data.yaw_quat(0.4), [0.9, 0.3, 0.2])])
     img, (true,) = w.camera(), w.camera_masks()
-    segs, masks = S.segment(img, S.SegConfig(nn_masks=False), None)
+    segs, masks = S.segment(img, S.SegConfig(nn_masks=False, grow=False), None)
     assert len(masks) == 1  # the grey arm, floor and shadows are not blocks
     inside, covered = (masks[0] & true).sum() / masks[0].sum(), (masks[0] & true).sum() / true.sum()
     assert inside > 0.98, inside  # the segment is the block's pixels and no others
     assert covered > 0.7, covered  # of the true mask, which (data.visible_masks) is one pixel wider all round, less
-    # the boundary pixels that edge-aware linking gives to the floor (0.74 measured)
+    # the blended rim that the colour filter drops (0.89 measured)
     assert np.ptp(segs[0][masks[0]], axis=0).max() == 0  # mean-colour fill: one colour inside the segment
+    grown = S.segment(img, S.SegConfig(nn_masks=False), None)[1][0]  # the default grows it by one pixel
+    assert (grown & true).sum() / true.sum() > covered and (grown & true).sum() / true.sum() > 0.95  # 1.00 measured
+    assert (grown & true).sum() / grown.sum() > 0.8  # and what it adds is mostly the rim (0.90 measured)
 
 
 def test_sawyer_embedder_training_lowers_its_loss():

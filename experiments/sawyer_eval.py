@@ -207,7 +207,7 @@ def probe_segments(cfg: SawyerEvalConfig) -> dict:
                         f"`python -m experiments.sawyer_eval --make-goals --goals {cfg.goals}`")
     t0 = time.time()
     w = SawyerWorld(6)
-    seg = SegConfig(mean_fill=False, nn_masks=False, edge_aware=cfg.edge_aware, absorb_thin=cfg.absorb_thin)
+    seg = SegConfig(mean_fill=False, nn_masks=False, edge_aware=cfg.edge_aware, absorb_thin=cfg.absorb_thin, grow=cfg.grow)
     real = replace(seg, layer_rows=tuple(w.layer_rows("real")) if cfg.layer_cut else ())
     train_cam = replace(seg, layer_rows=tuple(w.layer_rows("cam")) if cfg.layer_cut else ())
     rows, pics = [], []
@@ -238,7 +238,7 @@ def probe_segments(cfg: SawyerEvalConfig) -> dict:
               f"{s['missed']} missed", flush=True)
     out = cfg.out or "runs/sawyer/probe"
     variant = (("edge-aware" if cfg.edge_aware else "plain linking") + ("" if cfg.absorb_thin else ", thin rims kept")
-               + (" + layer cut" if cfg.layer_cut else ""))
+               + ("" if cfg.grow else ", not grown") + (" + layer cut" if cfg.layer_cut else ""))
     data.write_json(out + ".json", dict(variant=variant, summary=summary, views=rows, seconds=time.time() - t0,
                                         config=asdict(cfg)))
     data.write_png(out + ".png", data.image_grid([sum(pics[i:i + 5], []) for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
@@ -278,6 +278,9 @@ def main(argv=None):
     cfg = data.cli(SawyerEvalConfig, PRESETS, argv, description=__doc__.split("\n")[0])
     if cfg.iters < 1 or cfg.samples < 2 or not 0 < cfg.extra_frac <= 1:
         raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
+    if cfg.search not in plan.SEARCHES:
+        raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(plan.SEARCHES)}")
+    plan.check_split(cfg.search, cfg.samples, 5 if cfg.search == "per-goal" else cfg.restarts)  # goals hold up to 5 blocks
     if cfg.seeds:
         parse_seeds(cfg.seeds)  # a bad list is refused before anything runs
     if cfg.make_goals:

@@ -5,6 +5,7 @@
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -143,7 +144,7 @@ def test_a_single_rendered_block_is_not_split_and_the_layer_cut_splits_a_one_col
     assert mid[1] < rows[0] < mid[0] and abs(rows[0] - rows[1] - 12) < 1  # layers 0.8 apart are ~12 rows here
     assert len(S.segment(img, seg, None)[1]) == 1  # the paper's rule cannot split one colour
     cut = S.segment(img, S.SegConfig(nn_masks=False, layer_rows=tuple(rows)), None)[1]
-    assert len(cut) == 2 and all(((c & t).sum() / c.sum()) > 0.9 for c, t in zip(cut, true[[1, 0]])), cut.sum((1, 2))
+    assert len(cut) == 2 and all((c & t).sum() / (c | t).sum() > 0.8 for c, t in zip(cut, true[[1, 0]])), cut.sum((1, 2))  # IoU 0.95, 0.83
     w.close()
 
 
@@ -181,6 +182,9 @@ def test_oracle_masks_build_a_one_block_goal(tmp_path):
     segs, masks = S.segment(b.world.camera(), b.seg, None, true)
     assert (masks == true).all()  # the oracle's masks are MuJoCo's, untouched
     r = b.build(goal, np.random.default_rng([0, 0]))
+    assert r["n_segments"] == 1 and r["success"], r
+    b.cfg = replace(cfg, search="per-goal")  # lines 4-5 by plan.search_actions, as plan.py's --search
+    r = b.build(goal, np.random.default_rng([0, 1]))
     assert r["n_segments"] == 1 and r["success"], r
 
 
