@@ -168,7 +168,7 @@ class SawyerConfig:
     embed_positions: int = 100
     "poses per block (the paper: 100)"
     embed_steps: int = 12000
-    "Adam steps (batch 128) of the embedder (about 25 s; 3,000 fit worse and 40,000 overfit the ~980 views: README, Sec. 4)"
+    "Adam steps (batch 128) of the embedder (about 25 s; 3,000 and 40,000 built fewer goals: README, Sec. 4)"
     embed_seconds: float = 120.0
     "wall-clock cap on the embedder's training"
     mask_pairs: int = 1200
