@@ -37,7 +37,8 @@ Segmentation, as the paper's Sec. 4.4 (``segment``):
 The embedder (``Embedder``), o_m = f_embedder(a_m): a two-layer MLP (features of the action -> 512
 -> D).  Its data: camera images of the gripper holding each of ``embed_blocks`` blocks (cubes and
 rectangles of random colours) at 100 positions each, the arm posed by inverse kinematics; the
-label is what f_percept says about the held block's segment (steps 1-4 above), the input is the
+label is what f_percept says about the held block's segment (steps 1-4 above; the segments lying
+mostly on the block join first with ``--join-held``, off, since the fingers can cut it in two), the input is the
 action read from the gripper's true position.  Loss: mean squared error, Adam.
 
 Planning (``plan.algorithm1`` with the hooks ``embed`` and ``extra_cost``): the embedder replaces
@@ -163,6 +164,8 @@ class SawyerConfig:
     "CEM samples per iteration (paper 1000)"
     elite_frac: float = 0.1
     "CEM elite fraction (paper 0.1)"
+    join_held: bool = False
+    "the embedder's targets: segments lying mostly on the held block join into one (fingers cut a held rectangle in two; built 10 against 11.5, so off)"
     embed_blocks: int = 10
     "blocks in the embedder's data (half cubes, half rectangles)"
     embed_positions: int = 100
@@ -449,11 +452,13 @@ class MaskIndex:
 
 
 def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None,
-            true_masks: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+            true_masks: np.ndarray | None = None, pick=None) -> tuple[np.ndarray, np.ndarray]:
     """A camera image -> its object segments as the model sees them: (segments uint8 (K, 64, 64, 3),
     masks bool (K, 64, 64)).  Steps 1-4 of the module docstring; ``seg.mean_fill`` and
     ``seg.nn_masks`` switch steps 3 and 4 (the ablations).  ``true_masks`` (N, 64, 64), the
-    oracle (``--oracle-masks``, not the paper): MuJoCo's visible masks in place of steps 1-2."""
+    oracle (``--oracle-masks``, not the paper): MuJoCo's visible masks in place of steps 1-2.
+    ``pick``: masks (K, 64, 64) -> masks (K', 64, 64), applied right after step 2 (the
+    embedder's targets choose the held block's segment with it)."""
     if true_masks is not None:
         masks = true_masks[np.argsort(-true_masks.sum((1, 2)), kind="stable")]  # largest first, as components
         masks = masks[masks.sum((1, 2)) >= seg.min_pixels]
@@ -461,6 +466,8 @@ def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None,
         masks = components(img, colour_filter(img, seg.sat_min, seg.val_min), seg.chroma_tol, seg.min_pixels,
                            seg.edge_aware, seg.edge_tol, seg.merge_tol, seg.absorb_thin)
         masks = layer_cut(masks, seg.layer_rows, seg.min_pixels)
+    if pick is not None:
+        masks = pick(masks)
     if not len(masks):
         return np.zeros((0, data.IMG, data.IMG, 3), np.uint8), masks
     colours = np.stack([img[m].mean(0) for m in masks])  # (K, 3) mean colour inside each raw segment
@@ -549,14 +556,32 @@ def held_views(n_blocks: int = 16, positions: int = 100, seed: int = 0, cache: s
     return out
 
 
-def embedder_targets(views: dict, learned, seg: SegConfig, index, oracle: bool = False) -> tuple[np.ndarray, torch.Tensor]:
+def join_on(masks: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """The segments (K, H, W) that lie mostly (> half their pixels) on ``true`` (H, W), joined
+    into one (1, H, W); all of them unchanged if none does.  A rectangle cut in two by a finger:
+
+    >>> m = np.zeros((3, 1, 8), bool); m[0, 0, :3] = m[1, 0, 5:] = m[2, 0, 3:5] = True
+    >>> true = np.zeros((1, 8), bool); true[0, :3] = true[0, 5:] = True
+    >>> join_on(m[[0, 1]], true).astype(int).tolist(), len(join_on(m[[2]], true))
+    ([[[1, 1, 1, 0, 0, 1, 1, 1]]], 1)
+    """
+    inside = (masks & true).sum((1, 2)) > 0.5 * masks.sum((1, 2))  # (K,)
+    return masks[inside].any(0)[None] if inside.any() else masks
+
+
+def embedder_targets(views: dict, learned, seg: SegConfig, index, oracle: bool = False,
+                     join: bool = False) -> tuple[np.ndarray, torch.Tensor]:
     """What the perception module says about each held block: f_percept of the segment (steps
     1-4) that overlaps the block's true mask most.  Returns (actions (P', 8), o (P', D)) for the
     views where that segment covers the block with IoU > 0.3.  ``oracle``: the true mask in
-    place of steps 1-2 (``--oracle-masks``)."""
+    place of steps 1-2 (``--oracle-masks``).  ``join`` (``--join-held``): the segments of step 2
+    that lie mostly (> half their pixels) on the block's true mask become one segment first; the
+    gripper's fingers cut a held rectangle in two in about a quarter of its views.  The true
+    mask only chooses pixels here, as it chooses the segment; planning never sees it."""
     keep, S = [], []
     for i, (img, true) in enumerate(zip(views["images"], views["masks"])):
-        segs, masks = segment(img, seg, index, true[None] if oracle else None)
+        pick = (lambda m, t=true: join_on(m, t)) if join and not oracle else None
+        segs, masks = segment(img, seg, index, true[None] if oracle else None, pick)
         if not len(masks):
             continue
         iou = (masks & true).sum((1, 2)) / np.maximum((masks | true).sum((1, 2)), 1)
@@ -640,7 +665,7 @@ class Builder:
         if cfg.embedder:
             t = time.time()
             views = held_views(cfg.embed_blocks, cfg.embed_positions)
-            acts, o = embedder_targets(views, self.learned, self.seg_held, self.index, cfg.oracle_masks)
+            acts, o = embedder_targets(views, self.learned, self.seg_held, self.index, cfg.oracle_masks, cfg.join_held)
             self.embedder, self.embed_loss = train_embedder(acts, o, cfg.embed_seconds, cfg.embed_steps, quiet=quiet)
             self.embed_seconds = time.time() - t
         self.renderer = None if cfg.embedder else plan.ActionRenderer()
