@@ -836,6 +836,25 @@ def test_sawyer_embedder_training_lowers_its_loss():
     assert tuple(f(a[:5]).shape) == (5, 16)
 
 
+def test_sawyer_join_held_gives_the_embedder_the_whole_cut_block():
+    import sawyer_sim as S
+    img = np.zeros((1, 64, 64, 3), np.uint8)
+    img[0, 30:38, 10:40] = (220, 40, 40)  # a held rectangle ...
+    img[0, 28:40, 22:27] = (120, 120, 120)  # ... that a grey finger cuts in two
+    true = np.zeros((1, 64, 64), bool)
+    true[0, 30:38, 10:40] = True
+    true[0, 30:38, 22:27] = False  # its visible pixels
+    views = dict(images=img, masks=true, actions=np.zeros((1, 8)))
+
+    class Sum:  # a stand-in f_percept: the segment's pixel sum, so o grows with the segment
+        percept = staticmethod(lambda x: x.sum((2, 3, 4))[:, :, None])
+
+    seg = S.SegConfig(nn_masks=False, grow=False)
+    _, o_piece = S.embedder_targets(views, Sum, seg, None)
+    _, o_whole = S.embedder_targets(views, Sum, seg, None, join=True)
+    assert abs(float(o_whole[0, 0]) / float(o_piece[0, 0]) - 25 / 13) < 0.02, (o_whole, o_piece)  # 8 x (12 + 13) pixels against 8 x 13
+
+
 def test_sawyer_pick_and_place_puts_a_cube_within_tolerance(sawyer):
     S, w = sawyer
     w.reset([])
