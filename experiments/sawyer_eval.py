@@ -280,9 +280,13 @@ def main(argv=None):
         raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
     if cfg.search not in plan.SEARCHES:
         raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(plan.SEARCHES)}")
-    plan.check_split(cfg.search, cfg.samples, 5 if cfg.search == "per-goal" else cfg.restarts)  # goals hold up to 5 blocks
+    if cfg.search == "restarts":
+        plan.check_split("restarts", cfg.samples, cfg.restarts)
     if cfg.seeds:
         parse_seeds(cfg.seeds)  # a bad list is refused before anything runs
+    builds = not (cfg.make_goals or cfg.probe_segments or cfg.true_actions)
+    if builds and cfg.search == "per-goal":  # the first step shares its samples over every goal object, as plan.run
+        plan.check_split("per-goal", cfg.samples, max((len(g["blocks"]) for g in load_sawyer_goals(cfg)), default=1))
     if cfg.make_goals:
         print(f"wrote {make_goals(cfg.goals)}")
     elif cfg.probe_segments:

@@ -169,6 +169,8 @@ def test_probe_segments_on_two_goals_and_its_bad_input(tmp_path, capsys):
     assert rc == 2 and "no true masks (masks.npz)" in log and "Traceback" not in log, log
     rc, log = run("experiments.sawyer_eval", "--seeds", "0,one")
     assert rc == 2 and "--seeds '0,one': give comma-separated integers" in log and "Traceback" not in log, log
+    rc, log = run("experiments.sawyer_eval", "--search", "per-goal", "--samples", "8")  # goals of 5 blocks need 10
+    assert rc == 2 and "over 5 goal objects left" in log and "Traceback" not in log, log
 
 
 def test_oracle_masks_build_a_one_block_goal(tmp_path):
