@@ -339,6 +339,15 @@ def test_continued_run_starts_from_the_loaded_weights_and_says_init_is_ignored_o
     # --init with weights of another size names both sizes
     with pytest.raises(UserError, match="'D': 32.*'D': 48"):
         train.init_from(train.O2P2(tiny_cfg(D=48)), tiny_cfg(D=48), str(tmp_path / "w.pt"))
+    # --widen grows f_physics and keeps the loaded model's predictions; without it, the refusal names --widen
+    wide = tiny_cfg(physics_hidden=64, widen=True)
+    model = train.O2P2(wide)
+    train.init_from(model, wide, str(tmp_path / "w.pt"))
+    b = train.Pairs(cfg.data).batch(np.arange(40, 44), "cpu")
+    with torch.no_grad():
+        torch.testing.assert_close(model.eval()(b["S0"], b["valid"])["O_bar"], train.load_model(tmp_path / "w.pt")(b["S0"], b["valid"])["O_bar"])
+    with pytest.raises(UserError, match="or --widen"):
+        train.init_from(train.O2P2(tiny_cfg(physics_hidden=64)), tiny_cfg(physics_hidden=64), str(tmp_path / "w.pt"))
 
 
 def test_latent_term_and_snapshots(tiny_data, tmp_path):

@@ -132,6 +132,8 @@ class TrainConfig:
     "another dataset folder whose pairs join the training split only (e.g. data.py --off-support 0.5); held-out pairs stay --data's"
     init: str = ""
     "start a new run from these weights (e.g. results/o2p2_medium.pt) with a new optimiser; ignored when OUT already holds ckpt.pt (that run resumes)"
+    widen: bool = False
+    "with --init: weights whose f_physics is narrower (a smaller --physics-hidden) are widened to this run's, keeping their function (not in the paper)"
     probe: str = ""
     "instead of training: print the probe and heldout lines of this checkpoint on --data's held-out pairs"
     export: str = ""
@@ -560,14 +562,52 @@ def export_weights(model: O2P2, cfg: TrainConfig, path) -> None:
     data.atomic_write(path, lambda p: torch.save(state, p))
 
 
+def widen_mlp(old: dict, new: dict, prefix: str) -> dict:
+    """Net2Net-style widening of one of physics.mlp's MLPs, keeping its function.
+
+    The old hidden units keep their weights.  The new units get the fresh weights in ``new``
+    for their inputs, and zero weights out of them, so at step 0 they add nothing:
+    h1 = relu(W1 x), h2 = relu(W2 h1), y = W3 h2, with W2[old, new] = 0 and W3[:, new] = 0.
+
+    >>> _ = torch.manual_seed(0); from physics import mlp
+    >>> a, b = mlp(4, 8, 4), mlp(4, 16, 4); x = torch.randn(3, 4)
+    >>> _ = b.load_state_dict(widen_mlp(a.state_dict(), b.state_dict(), ""))
+    >>> torch.allclose(a(x), b(x), atol=1e-6)
+    True
+    """
+    out = {k: v.clone() for k, v in new.items()}
+    h = old[prefix + "0.weight"].shape[0]  # the old hidden size
+    for i in (0, 2, 4):  # the three Linear layers of mlp()
+        W, b = old[f"{prefix}{i}.weight"], old[f"{prefix}{i}.bias"]
+        out[f"{prefix}{i}.weight"][:W.shape[0], :W.shape[1]] = W  # old units, old inputs
+        out[f"{prefix}{i}.bias"][:b.shape[0]] = b
+        if i > 0:
+            out[f"{prefix}{i}.weight"][:W.shape[0], h:] = 0  # nothing flows from a new unit into an old one
+    return out
+
+
 def init_from(model: O2P2, cfg: TrainConfig, path: str) -> None:
-    """--init: copy exported (or checkpoint) weights into ``model``; the sizes must match."""
+    """--init: copy exported (or checkpoint) weights into ``model``; the sizes must match, except
+    that --widen lets a narrower f_physics grow to this run's --physics-hidden (widen_mlp)."""
     ck = read_weights(path, "weights for --init")
-    if ck["model_config"] != model_config(cfg):
-        flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in ck["model_config"].items())
-        raise UserError(f"--init {path} has model config {ck['model_config']}, this run has {model_config(cfg)}: "
-                        f"pass the same sizes ({flags}) or other weights")
-    model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
+    theirs, ours = ck["model_config"], model_config(cfg)
+    state = {k: v.float() for k, v in ck["model"].items()}
+    same_but_hidden = {k: v for k, v in theirs.items() if k != "physics_hidden"} == \
+        {k: v for k, v in ours.items() if k != "physics_hidden"}
+    if cfg.widen and same_but_hidden and theirs["physics_hidden"] < ours["physics_hidden"]:
+        fresh = model.state_dict()
+        for name in ("physics.f_trans.", "physics.f_interact."):
+            part = {k: v for k, v in state.items() if k.startswith(name)}
+            state.update(widen_mlp(part, {k: v for k, v in fresh.items() if k.startswith(name)}, name))
+        print(f"widened f_physics from {theirs['physics_hidden']} to {ours['physics_hidden']} hidden units "
+              f"(the new units start with zero outgoing weights: the same function at step 0)")
+    elif theirs != ours:
+        flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in theirs.items())
+        hint = (" (or --widen, to grow its f_physics to this --physics-hidden)"
+                if same_but_hidden and theirs["physics_hidden"] < ours["physics_hidden"] else "")
+        raise UserError(f"--init {path} has model config {theirs}, this run has {ours}: "
+                        f"pass the same sizes ({flags}) or other weights{hint}")
+    model.load_state_dict(state)
 
 
 def setup(cfg: TrainConfig) -> tuple[torch.device, str]:
