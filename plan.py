@@ -694,16 +694,37 @@ def pixel_terms(f_render, O_goal: torch.Tensor, S_goal: torch.Tensor, w_obs: flo
     >>> o_m, o_bar = torch.zeros(2, 4), torch.tensor([[0.0, 0, 0, 0], [1, 0, 0, 0]])
     >>> [round(x, 3) for x in cost(None, o_m, o_bar, np.array([0, 0])).tolist()]   # 3 * sqrt(2) * 1/3
     [0.0, 1.414]
+
+    The per-goal search scores each batch twice (against the nearest goal object, then against its
+    own): a second call with the same ``o_bar`` renders only what the first did not (``calls``
+    holds the size of each f_render batch; frac 0.5 renders the best one of the two samples):
+
+    >>> calls = []; g = lambda O: (calls.append(len(O)) or f(O)[0],)
+    >>> cost = pixel_terms(g, torch.eye(4)[:2], torch.zeros(2, 3, 64, 64), frac=0.5)
+    >>> _ = cost(None, o_m, o_bar, np.array([0, 0])); _ = cost(None, o_m, o_bar, np.array([1, 0])); calls
+    [2]
+    >>> _ = cost(None, o_m, o_bar.clone(), np.array([1, 0])); calls   # a new batch renders again
+    [2, 2]
     """
     c = float(torch.pdist(O_goal).mean()) if len(O_goal) > 1 else float(O_goal.norm(dim=1).mean())
+    cache = dict(o_bar=None, R={})  # sample index -> (f_render(o_bar), f_render(o_m)) for the last o_bar
+
+    def rendered(o_m, o_bar, best):  # (k,) -> R_bar, R_m (k, 3, 64, 64), reusing the last call's renders
+        if cache["o_bar"] is not o_bar:
+            cache.update(o_bar=o_bar, R={})
+        new = [i for i in best.tolist() if i not in cache["R"]]
+        if new:
+            R = f_render(torch.cat([o_bar[new], o_m[new]])[:, None])[0]  # f_render(o_bar), f_render(o_m)   (2k', 3, 64, 64)
+            cache["R"].update({i: (R[j], R[len(new) + j]) for j, i in enumerate(new)})
+        pairs = [cache["R"][i] for i in best.tolist()]
+        return torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
 
     @torch.no_grad()
     def extra_cost(a, o_m, o_bar, goal_index):
         d = (o_bar - O_goal[goal_index]).norm(dim=1)  # line 12's d_m again, to choose whom to render   (M,)
         k = max(1, int(np.ceil(frac * len(o_bar))))
         best = torch.argsort(d)[:k]  # (k,)
-        R = f_render(torch.cat([o_bar[best], o_m[best]])[:, None])[0]  # f_render(o_bar), f_render(o_m)   (2k, 3, 64, 64)
-        R_bar, R_m = R[:k], R[k:]
+        R_bar, R_m = rendered(o_m, o_bar, best)  # (k, 3, 64, 64) each
         term = c * (w_obs * ((R_bar - S_goal[goal_index[best.numpy()]]) ** 2).mean((1, 2, 3))
                     + w_move * ((R_m - R_bar) ** 2).mean((1, 2, 3)))  # (k,)
         out = torch.full((len(o_bar),), float(term.max()))
