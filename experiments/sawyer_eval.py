@@ -7,6 +7,7 @@ goals/sawyer from camera images (O2P2, Janner et al. ICLR 2019, Sec. 4.4 and app
     python -m experiments.sawyer_eval --seeds 0,1             # one run per seed, the mean last (one run varies by ~2 goals)
     python -m experiments.sawyer_eval --oracle-masks          # MuJoCo's true masks in place of segmentation (an upper bound)
     python -m experiments.sawyer_eval --probe-segments        # the count probe: segments against the true masks, no building
+    python -m experiments.sawyer_eval --diagnose-shapes       # each goal rectangle's cost against cubes in its place
     python -m experiments.sawyer_eval --make-goals            # (re)write goals/sawyer
 
 ``--layer-cut`` (beyond the paper) and ``--no-edge-aware`` (the old chaining) change the
@@ -24,12 +25,14 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 import data
 import plan
 from data import Block, UserError
 from experiments.common import parse_seeds
-from sawyer_sim import PICKABLE, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, segment
+from plan import A_SHAPE, A_X
+from sawyer_sim import PICKABLE, SHAPES, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, segment
 
 
 @dataclass
@@ -51,6 +54,8 @@ class SawyerEvalConfig(SawyerConfig):
     "with --true-actions: a placement counts when the block rests within this of its target (max over x, y, z)"
     probe_segments: bool = False
     "instead of building: segment the goal images, the views while building and 4 recoloured copies of each goal; compare with MuJoCo's true masks"
+    diagnose_shapes: bool = False
+    "instead of building: for each goal rectangle that rests on others, teacher-forced (the layers below it in place), d_m and the two pixel terms of the true rectangle and of cubes in its place"
     seeds: str = ""
     "comma-separated seeds, e.g. 0,1: one evaluation each (PREFIX_seedS.*), then their mean (one run varies by about 2 goals)"
 
@@ -256,6 +261,76 @@ def label_image(masks: np.ndarray) -> np.ndarray:
     return img
 
 
+def rectangle_steps(goal: dict) -> list[tuple[int, list[Block]]]:
+    """The goal's rectangles that rest on other blocks, each with the blocks of the layers below it
+    (here the cube under it and the rectangle on the floor beside it; that one rests on nothing):
+
+    >>> g = dict(blocks=[Block("cube", [0, 0, -0.1]), Block("horizontal_rectangle", [0, 0, 0.7]), Block("horizontal_rectangle", [2, 0, -0.1])])
+    >>> [(k, len(below)) for k, below in rectangle_steps(g)]
+    [(1, 2)]
+    """
+    out = []
+    for k, b in enumerate(goal["blocks"]):
+        below = [c for c in goal["blocks"] if c.pos[2] < b.pos[2] - 0.4]  # a layer is 0.8 high
+        if b.shape == "horizontal_rectangle" and below:
+            out.append((k, below))
+    return out
+
+
+@torch.no_grad()
+def diagnose_shapes(cfg: SawyerEvalConfig, builder: Builder | None = None) -> dict:
+    """Why cubes go where rectangles belong: for each goal rectangle resting on others, the layers
+    below it in place (teacher-forced), the cost of the true rectangle against the cheapest cube
+    at its place or 0.2-0.4 beside it along x, split into d_m, the observed-segment term and the
+    before/after-physics term (plan.pixel_terms, every sample rendered)."""
+    builder = builder or Builder(cfg)
+    w, learned = builder.world, builder.learned
+    f_render = lambda O: builder.model.render(O, None)
+    rows = []
+    for g in load_sawyer_goals(cfg):
+        for k, below in rectangle_steps(g):
+            w.reset(g["blocks"])
+            S_goal = builder.observe_camera()  # (N, 3, 64, 64)
+            if not len(S_goal):
+                continue
+            w.reset(below)
+            O_goal, O_curr = learned.percept(S_goal[None])[0], learned.percept(builder.observe_camera()[None])[0]
+            rect = data.true_action(g["blocks"][k])  # (8,)
+            cubes = np.repeat(rect[None], 5, 0)
+            cubes[:, A_SHAPE] = SHAPES.index("cube")
+            cubes[:, A_X] += [0.0, -0.2, 0.2, -0.4, 0.4]
+            a = np.concatenate([rect[None], cubes])  # (6, 8): the rectangle, then the cubes
+            embed = (lambda x: builder.embedder(x)[:, None]) if builder.embedder is not None else None
+            o_m, o_bar, d_m, g_m = plan.score_actions(a, builder.renderer, learned.percept, learned.physics_new,
+                                                      O_curr, O_goal, embed)
+            terms = [plan.pixel_terms(f_render, O_goal, S_goal, wo, wm, 1.0)(a, o_m, o_bar, g_m.numpy()).numpy()
+                     for wo, wm in ((cfg.w_obs, 0.0), (0.0, cfg.w_move))]
+            d, obs, move = d_m.numpy(), terms[0], terms[1]
+            total = d + obs + move
+            j = 1 + int(np.argmin(total[1:]))  # the cheapest cube
+            rows.append(dict(goal=g["id"], block=k, segments=len(S_goal), n_goal=len(g["blocks"]),
+                             rect=dict(d=float(d[0]), obs=float(obs[0]), move=float(move[0])),
+                             cube=dict(d=float(d[1:].min()), obs=float(obs[j]), move=float(move[j]), dx=float(cubes[j - 1, A_X] - rect[A_X])),
+                             cube_wins_d=bool(d[1:].min() < d[0]), cube_wins_total=bool(total[j] < total[0])))
+            r = rows[-1]
+            print(f"goal {g['id']:2d} block {k}  segments {len(S_goal)}/{len(g['blocks'])}  rectangle d {d[0]:6.0f} obs {obs[0]:6.0f} "
+                  f"move {move[0]:6.0f}  |  best cube d {d[j]:6.0f} obs {obs[j]:6.0f} move {move[j]:6.0f}"
+                  f"  {'cube' if r['cube_wins_total'] else 'rectangle'} wins", flush=True)
+    n = len(rows)
+    mean = lambda who, t: float(np.mean([r[who][t] for r in rows])) if rows else float("nan")
+    summary = dict(steps=n, cube_wins_d=sum(r["cube_wins_d"] for r in rows),
+                   cube_wins_total=sum(r["cube_wins_total"] for r in rows),
+                   mean_move=dict(rect=mean("rect", "move"), cube=mean("cube", "move")),
+                   mean_obs=dict(rect=mean("rect", "obs"), cube=mean("cube", "obs")), rows=rows, config=asdict(cfg))
+    out = cfg.out or "runs/sawyer/diagnose_shapes"
+    data.write_json(out + ".json", summary)
+    print(f"wrote {out}.json")
+    print(f"rectangle steps {n}: a cube costs less on d_m in {summary['cube_wins_d']}/{n}, on d_m + pixel terms in "
+          f"{summary['cube_wins_total']}/{n}; mean move term rectangle {summary['mean_move']['rect']:.0f} cube "
+          f"{summary['mean_move']['cube']:.0f}, mean obs term rectangle {summary['mean_obs']['rect']:.0f} cube {summary['mean_obs']['cube']:.0f}")
+    return summary
+
+
 def evaluate_seeds(cfg: SawyerEvalConfig) -> dict:
     """``evaluate`` once per seed of --seeds with one Builder (the model, mask index and
     embedder do not depend on the seed), each to PREFIX_seedS; the last line is the mean."""
@@ -284,13 +359,15 @@ def main(argv=None):
         plan.check_split("restarts", cfg.samples, cfg.restarts)
     if cfg.seeds:
         parse_seeds(cfg.seeds)  # a bad list is refused before anything runs
-    builds = not (cfg.make_goals or cfg.probe_segments or cfg.true_actions)
+    builds = not (cfg.make_goals or cfg.probe_segments or cfg.true_actions or cfg.diagnose_shapes)
     if builds and cfg.search == "per-goal":  # the first step shares its samples over every goal object, as plan.run
         plan.check_split("per-goal", cfg.samples, max((len(g["blocks"]) for g in load_sawyer_goals(cfg)), default=1))
     if cfg.make_goals:
         print(f"wrote {make_goals(cfg.goals)}")
     elif cfg.probe_segments:
         probe_segments(cfg)
+    elif cfg.diagnose_shapes:
+        diagnose_shapes(cfg)
     elif cfg.seeds:
         evaluate_seeds(cfg)
     elif cfg.true_actions:

@@ -190,6 +190,18 @@ def test_oracle_masks_build_a_one_block_goal(tmp_path):
     assert r["n_segments"] == 1 and r["success"], r
 
 
+def test_diagnose_shapes_scores_each_resting_rectangle_against_cubes(tmp_path):
+    """Goal 1 of goals/sawyer is three rectangles stacked: two rest on others.  With true masks,
+    the shipped model's d_m prefers the true rectangle to every cube in its place."""
+    cfg = sawyer_eval.SawyerEvalConfig(oracle_masks=True, nn_masks=False, embedder=False, limit=2,
+                                       out=str(tmp_path / "shapes"))
+    summary = sawyer_eval.diagnose_shapes(cfg)
+    assert [(r["goal"], r["block"]) for r in summary["rows"]] == [(1, 1), (1, 2)], summary["rows"]
+    assert summary["cube_wins_d"] == 0 and (tmp_path / "shapes.json").exists()
+    for r in summary["rows"]:
+        assert r["segments"] == 3 and min(r["rect"]["obs"], r["rect"]["move"], r["cube"]["move"]) >= 0, r
+
+
 def test_closed_loop_report_names_each_search_beside_the_teacher_forced_shares(tmp_path):
     from experiments import closed_loop
     goal = [data.Block("cube", [0, 0, -0.1], rgb=[1, 0, 0]), data.Block("cube", [0, 0, 0.7], rgb=[0, 0, 1])]
