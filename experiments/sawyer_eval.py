@@ -277,45 +277,45 @@ def rectangle_steps(goal: dict) -> list[tuple[int, list[Block]]]:
     return out
 
 
-@torch.no_grad()
 def diagnose_shapes(cfg: SawyerEvalConfig, builder: Builder | None = None) -> dict:
     """Why cubes go where rectangles belong: for each goal rectangle resting on others, the layers
     below it in place (teacher-forced), the cost of the true rectangle against the cheapest cube
     at its place or 0.2-0.4 beside it along x, split into d_m, the observed-segment term and the
     before/after-physics term (plan.pixel_terms, every sample rendered)."""
-    builder = builder or Builder(cfg)
+    builder = builder or Builder(cfg)  # (fits the embedder: outside no_grad)
     w, learned = builder.world, builder.learned
     f_render = lambda O: builder.model.render(O, None)
     rows = []
-    for g in load_sawyer_goals(cfg):
-        for k, below in rectangle_steps(g):
-            w.reset(g["blocks"])
-            S_goal = builder.observe_camera()  # (N, 3, 64, 64)
-            if not len(S_goal):
-                continue
-            w.reset(below)
-            O_goal, O_curr = learned.percept(S_goal[None])[0], learned.percept(builder.observe_camera()[None])[0]
-            rect = data.true_action(g["blocks"][k])  # (8,)
-            cubes = np.repeat(rect[None], 5, 0)
-            cubes[:, A_SHAPE] = SHAPES.index("cube")
-            cubes[:, A_X] += [0.0, -0.2, 0.2, -0.4, 0.4]
-            a = np.concatenate([rect[None], cubes])  # (6, 8): the rectangle, then the cubes
-            embed = (lambda x: builder.embedder(x)[:, None]) if builder.embedder is not None else None
-            o_m, o_bar, d_m, g_m = plan.score_actions(a, builder.renderer, learned.percept, learned.physics_new,
-                                                      O_curr, O_goal, embed)
-            terms = [plan.pixel_terms(f_render, O_goal, S_goal, wo, wm, 1.0)(a, o_m, o_bar, g_m.numpy()).numpy()
-                     for wo, wm in ((cfg.w_obs, 0.0), (0.0, cfg.w_move))]
-            d, obs, move = d_m.numpy(), terms[0], terms[1]
-            total = d + obs + move
-            j = 1 + int(np.argmin(total[1:]))  # the cheapest cube
-            rows.append(dict(goal=g["id"], block=k, segments=len(S_goal), n_goal=len(g["blocks"]),
-                             rect=dict(d=float(d[0]), obs=float(obs[0]), move=float(move[0])),
-                             cube=dict(d=float(d[1:].min()), obs=float(obs[j]), move=float(move[j]), dx=float(cubes[j - 1, A_X] - rect[A_X])),
-                             cube_wins_d=bool(d[1:].min() < d[0]), cube_wins_total=bool(total[j] < total[0])))
-            r = rows[-1]
-            print(f"goal {g['id']:2d} block {k}  segments {len(S_goal)}/{len(g['blocks'])}  rectangle d {d[0]:6.0f} obs {obs[0]:6.0f} "
-                  f"move {move[0]:6.0f}  |  best cube d {d[j]:6.0f} obs {obs[j]:6.0f} move {move[j]:6.0f}"
-                  f"  {'cube' if r['cube_wins_total'] else 'rectangle'} wins", flush=True)
+    with torch.no_grad():
+        for g in load_sawyer_goals(cfg):
+            for k, below in rectangle_steps(g):
+                w.reset(g["blocks"])
+                S_goal = builder.observe_camera()  # (N, 3, 64, 64)
+                if not len(S_goal):
+                    continue
+                w.reset(below)
+                O_goal, O_curr = learned.percept(S_goal[None])[0], learned.percept(builder.observe_camera()[None])[0]
+                rect = data.true_action(g["blocks"][k])  # (8,)
+                cubes = np.repeat(rect[None], 5, 0)
+                cubes[:, A_SHAPE] = SHAPES.index("cube")
+                cubes[:, A_X] += [0.0, -0.2, 0.2, -0.4, 0.4]
+                a = np.concatenate([rect[None], cubes])  # (6, 8): the rectangle, then the cubes
+                embed = (lambda x: builder.embedder(x)[:, None]) if builder.embedder is not None else None
+                o_m, o_bar, d_m, g_m = plan.score_actions(a, builder.renderer, learned.percept, learned.physics_new,
+                                                          O_curr, O_goal, embed)
+                terms = [plan.pixel_terms(f_render, O_goal, S_goal, wo, wm, 1.0)(a, o_m, o_bar, g_m.numpy()).numpy()
+                         for wo, wm in ((cfg.w_obs, 0.0), (0.0, cfg.w_move))]
+                d, obs, move = d_m.numpy(), terms[0], terms[1]
+                total = d + obs + move
+                j = 1 + int(np.argmin(total[1:]))  # the cheapest cube
+                rows.append(dict(goal=g["id"], block=k, segments=len(S_goal), n_goal=len(g["blocks"]),
+                                 rect=dict(d=float(d[0]), obs=float(obs[0]), move=float(move[0])),
+                                 cube=dict(d=float(d[j]), obs=float(obs[j]), move=float(move[j]), dx=float(cubes[j - 1, A_X] - rect[A_X])),
+                                 cube_wins_d=bool(d[1:].min() < d[0]), cube_wins_total=bool(total[j] < total[0])))
+                r = rows[-1]
+                print(f"goal {g['id']:2d} block {k}  segments {len(S_goal)}/{len(g['blocks'])}  rectangle d {d[0]:6.0f} obs {obs[0]:6.0f} "
+                      f"move {move[0]:6.0f}  |  best cube d {d[j]:6.0f} obs {obs[j]:6.0f} move {move[j]:6.0f}"
+                      f"  {'cube' if r['cube_wins_total'] else 'rectangle'} wins", flush=True)
     n = len(rows)
     mean = lambda who, t: float(np.mean([r[who][t] for r in rows])) if rows else float("nan")
     summary = dict(steps=n, cube_wins_d=sum(r["cube_wins_d"] for r in rows),
