@@ -563,7 +563,8 @@ def export_weights(model: O2P2, cfg: TrainConfig, path) -> None:
 
 
 def widen_mlp(old: dict, new: dict, prefix: str) -> dict:
-    """Net2Net-style widening of one of physics.mlp's MLPs, keeping its function.
+    """Widen one of physics.mlp's MLPs and keep its function (as Net2Net does, but the new units
+    are fresh, not copies).
 
     The old hidden units keep their weights.  The new units get the fresh weights in ``new``
     for their inputs, and zero weights out of them, so at step 0 they add nothing:
