@@ -670,6 +670,10 @@ class Builder:
             self.embed_seconds = time.time() - t
         self.renderer = None if cfg.embedder else plan.ActionRenderer()
 
+    def embed(self, a: np.ndarray) -> torch.Tensor:
+        """Lines 6-8 by the embedder: actions (M, 8) -> o_m (M, 1, D), as algorithm1's ``embed``."""
+        return self.embedder(a)[:, None]
+
     def observe_camera(self) -> torch.Tensor:
         """Line 3 (and the goal): the real camera image, segmented (steps 1-4), as the model's
         input (K, 3, 64, 64)."""
@@ -691,9 +695,6 @@ class Builder:
         w.recording = [] if record else None
         plan_s, t_exec = [0.0], [0.0]
         O_goal = self.learned.percept(S_goal[None])[0] if len(S_goal) else None
-
-        def embed(a):
-            return self.embedder(a)[:, None]  # (M, 1, D)
 
         extra_cost = None  # Sec. 4.4's two pixel terms (plan.pixel_terms)
         if cfg.extra_terms and O_goal is not None:
@@ -717,7 +718,7 @@ class Builder:
         if len(S_goal):
             steps = plan.algorithm1(S_goal, self.learned.percept, self.learned.physics_new, self.renderer,
                                     self.observe_camera, execute, search,
-                                    embed=embed if cfg.embedder else None,
+                                    embed=self.embed if cfg.embedder else None,
                                     extra_cost=extra_cost)
         built = w.blocks()
         s = plan.score_build(goal["blocks"], built, cfg.threshold)

@@ -593,9 +593,9 @@ def init_from(model: O2P2, cfg: TrainConfig, path: str) -> None:
     ck = read_weights(path, "weights for --init")
     theirs, ours = ck["model_config"], model_config(cfg)
     state = {k: v.float() for k, v in ck["model"].items()}
-    same_but_hidden = {k: v for k, v in theirs.items() if k != "physics_hidden"} == \
-        {k: v for k, v in ours.items() if k != "physics_hidden"}
-    if cfg.widen and same_but_hidden and theirs["physics_hidden"] < ours["physics_hidden"]:
+    widenable = theirs["physics_hidden"] < ours["physics_hidden"] and \
+        {k: v for k, v in theirs.items() if k != "physics_hidden"} == {k: v for k, v in ours.items() if k != "physics_hidden"}
+    if cfg.widen and widenable:
         fresh = model.state_dict()
         for name in ("physics.f_trans.", "physics.f_interact."):
             part = {k: v for k, v in state.items() if k.startswith(name)}
@@ -604,8 +604,7 @@ def init_from(model: O2P2, cfg: TrainConfig, path: str) -> None:
               f"(the new units start with zero outgoing weights: the same function at step 0)")
     elif theirs != ours:
         flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in theirs.items())
-        hint = (" (or --widen, to grow its f_physics to this --physics-hidden)"
-                if same_but_hidden and theirs["physics_hidden"] < ours["physics_hidden"] else "")
+        hint = " (or --widen, to grow its f_physics to this --physics-hidden)" if widenable else ""
         raise UserError(f"--init {path} has model config {theirs}, this run has {ours}: "
                         f"pass the same sizes ({flags}) or other weights{hint}")
     model.load_state_dict(state)

@@ -30,6 +30,7 @@ import torch
 import data
 import plan
 from data import Block, UserError
+from experiments.closed_loop import supports
 from experiments.common import parse_seeds
 from plan import A_SHAPE, A_X
 from sawyer_sim import PICKABLE, SHAPES, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, segment
@@ -262,19 +263,17 @@ def label_image(masks: np.ndarray) -> np.ndarray:
 
 
 def rectangle_steps(goal: dict) -> list[tuple[int, list[Block]]]:
-    """The goal's rectangles that rest on other blocks, each with the blocks of the layers below it
-    (here the cube under it and the rectangle on the floor beside it; that one rests on nothing):
+    """The goal's rectangles that rest on other blocks (closed_loop.supports), each with the blocks of
+    the layers below it (here the cube under it and the rectangle on the floor beside it, which
+    rests on nothing):
 
     >>> g = dict(blocks=[Block("cube", [0, 0, -0.1]), Block("horizontal_rectangle", [0, 0, 0.7]), Block("horizontal_rectangle", [2, 0, -0.1])])
     >>> [(k, len(below)) for k, below in rectangle_steps(g)]
     [(1, 2)]
     """
-    out = []
-    for k, b in enumerate(goal["blocks"]):
-        below = [c for c in goal["blocks"] if c.pos[2] < b.pos[2] - 0.4]  # a layer is 0.8 high
-        if b.shape == "horizontal_rectangle" and below:
-            out.append((k, below))
-    return out
+    blocks = goal["blocks"]
+    return [(k, [c for c in blocks if c.pos[2] < b.pos[2] - 0.4])  # the layers below (a layer is 0.8 high)
+            for k, (b, on) in enumerate(zip(blocks, supports(blocks))) if b.shape == "horizontal_rectangle" and on]
 
 
 def diagnose_shapes(cfg: SawyerEvalConfig, builder: Builder | None = None) -> dict:
@@ -288,21 +287,24 @@ def diagnose_shapes(cfg: SawyerEvalConfig, builder: Builder | None = None) -> di
     rows = []
     with torch.no_grad():
         for g in load_sawyer_goals(cfg):
-            for k, below in rectangle_steps(g):
-                w.reset(g["blocks"])
-                S_goal = builder.observe_camera()  # (N, 3, 64, 64)
-                if not len(S_goal):
-                    continue
+            steps = rectangle_steps(g)
+            if not steps:
+                continue
+            w.reset(g["blocks"])
+            S_goal = builder.observe_camera()  # (N, 3, 64, 64)
+            if not len(S_goal):
+                continue
+            O_goal = learned.percept(S_goal[None])[0]  # (N, D)
+            for k, below in steps:
                 w.reset(below)
-                O_goal, O_curr = learned.percept(S_goal[None])[0], learned.percept(builder.observe_camera()[None])[0]
+                O_curr = learned.percept(builder.observe_camera()[None])[0]  # (n, D)
                 rect = data.true_action(g["blocks"][k])  # (8,)
                 cubes = np.repeat(rect[None], 5, 0)
                 cubes[:, A_SHAPE] = SHAPES.index("cube")
                 cubes[:, A_X] += [0.0, -0.2, 0.2, -0.4, 0.4]
                 a = np.concatenate([rect[None], cubes])  # (6, 8): the rectangle, then the cubes
-                embed = (lambda x: builder.embedder(x)[:, None]) if builder.embedder is not None else None
                 o_m, o_bar, d_m, g_m = plan.score_actions(a, builder.renderer, learned.percept, learned.physics_new,
-                                                          O_curr, O_goal, embed)
+                                                          O_curr, O_goal, builder.embed if cfg.embedder else None)
                 terms = [plan.pixel_terms(f_render, O_goal, S_goal, wo, wm, 1.0)(a, o_m, o_bar, g_m.numpy()).numpy()
                          for wo, wm in ((cfg.w_obs, 0.0), (0.0, cfg.w_move))]
                 d, obs, move = d_m.numpy(), terms[0], terms[1]
