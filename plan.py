@@ -44,7 +44,7 @@ import torch  # noqa: E402
 import data  # noqa: E402  (sets MUJOCO_GL before mujoco is imported)
 import mujoco  # noqa: E402
 import train  # noqa: E402
-from data import SHAPES, Block, UserError, World, scene_world
+from data import HALF, SHAPES, Block, UserError, World, scene_world
 from perceive import images, segments as to_segments  # the model's input forms
 
 METHODS = ("ours", "nophysics", "oracle-pixels", "oracle-objects")
@@ -91,6 +91,8 @@ class PlanConfig:
     "the box actions are drawn from: train (the training data's held block, TRAIN_RANGE; default: it builds more, README section 3) | goals (where goal blocks lie, GOAL_RANGE)"
     shape_floor: float = 0.02
     "CEM: no shape's probability drops below this"
+    footprint: bool = False
+    "x bounds per shape: a block's footprint stays where a cube's can be in the box (rectangles |x| <= 1.35 in train); at the box edge a rectangle is cut by the image border and its segment passes for a cube's (README section 3)"
     settle_steps: int = 1000
     "physics steps after a release (1000 = 2 s, the original's horizon; stops early at rest)"
     threshold: float = 0.2
@@ -288,6 +290,25 @@ def action_ranges(cfg: PlanConfig) -> tuple[np.ndarray, np.ndarray]:
     return np.array([x0, y0, z0, 0.0, 0.0, 0.0, 0.0]), np.array([x1, y1, z1, np.pi, 1.0, 1.0, 1.0])
 
 
+def x_margins(cfg: PlanConfig) -> np.ndarray:
+    """How far inside the box's x bounds each shape's centre must stay (--footprint): the part of
+    its half length beyond a cube's, so that every shape's footprint stays inside the footprint a
+    cube can have in the box.  Beyond the paper: at the training box's edge, x = +-1.75, a
+    rectangle (half length 0.8) reaches x +-2.55, past the image border (about +-1.9 at the front
+    of a block at y = 0: the camera at y = 5 with fovy 45), and its visible segment is the size of a
+    cube's; no goal rectangle lies beyond |x| = 1.11 (README section 3).
+
+    >>> x_margins(PlanConfig(footprint=True)).tolist(), x_margins(PlanConfig()).tolist()
+    ([0.0, 0.4, 0.0], [0.0, 0.0, 0.0])
+    """
+    return np.array([HALF[s][0] - HALF["cube"][0] if cfg.footprint else 0.0 for s in SHAPES])
+
+
+def action_dist(cfg: PlanConfig, k: int = 1) -> "ActionDist":
+    """Line 5's uniform distribution over actions for a config: its box, shape floor and x margins."""
+    return ActionDist(*action_ranges(cfg), k=k, floor=cfg.shape_floor, x_margin=x_margins(cfg))
+
+
 class BoxGaussian:
     """A distribution over a box [lo, hi]^D: uniform until fitted, then a diagonal Gaussian
     (clipped to the box).  The plain form of CEM's sampler, for tests and for other cost functions.
@@ -324,10 +345,11 @@ class ActionDist:
     C_YAW = A_YAW - A_X  # yaw's column in the continuous part (x, y, z, yaw, r, g, b) that lo, hi, mean, std cover
 
     def __init__(self, lo, hi, k: int = 1, probs=None, mean=None, std=None, floor: float = 0.02,
-                 min_std: float = 1e-3):
+                 min_std: float = 1e-3, x_margin=None):
         self.lo, self.hi, self.k, self.floor, self.min_std = np.asarray(lo, float), np.asarray(hi, float), k, floor, min_std
         self.probs = np.full((k, len(SHAPES)), 1 / len(SHAPES)) if probs is None else probs  # (k, 3)
         self.mean, self.std = mean, std  # (k, 7) each, None = uniform
+        self.x_margin = np.zeros(len(SHAPES)) if x_margin is None else np.asarray(x_margin, float)  # (3,) x_margins
 
     def sample(self, rng: np.random.Generator, m: int) -> np.ndarray:
         a = np.zeros((m, self.k, 8))
@@ -338,6 +360,14 @@ class ActionDist:
             else:
                 a[:, j, A_X:] = np.clip(rng.normal(self.mean[j], self.std[j], (m, 7)), self.lo, self.hi)
         a[..., A_YAW] = np.where(a[..., A_SHAPE] == RECT, 0.0, a[..., A_YAW])
+        if self.x_margin.any():  # --footprint: each shape's own x bounds (the same draws, so margins 0 change nothing)
+            mx = self.x_margin[a[..., A_SHAPE].astype(int)]  # (m,) or (m, k)
+            x0, x1 = self.lo[0], self.hi[0]
+            if self.mean is None:  # uniform: squeeze [x0, x1] into [x0 + mx, x1 - mx]
+                x = x0 + mx + (a[..., A_X] - x0) * (x1 - x0 - 2 * mx) / (x1 - x0)
+            else:
+                x = np.clip(a[..., A_X], x0 + mx, x1 - mx)
+            a[..., A_X] = np.where(mx > 0, x, a[..., A_X])
         return a[:, 0] if self.k == 1 else a
 
     def fit(self, elite: np.ndarray) -> "ActionDist":
@@ -354,7 +384,7 @@ class ActionDist:
             else:
                 mean[j, y], std[j, y] = (self.lo[y] + self.hi[y]) / 2, (self.hi[y] - self.lo[y]) / np.sqrt(12)
         std = np.maximum(std, self.min_std * (self.hi - self.lo))
-        return ActionDist(self.lo, self.hi, self.k, probs, mean, std, self.floor, self.min_std)
+        return ActionDist(self.lo, self.hi, self.k, probs, mean, std, self.floor, self.min_std, self.x_margin)
 
 
 def cem(cost_fn, dist, rng: np.random.Generator, iters: int = 5, samples: int = 1000, elite_frac: float = 0.1) -> dict:
@@ -793,7 +823,7 @@ class Episode:
     def search(self, cost_fn):
         iters, samples = (self.cfg.oracle_iters, self.cfg.oracle_samples) if self.oracle else (self.cfg.iters, self.cfg.samples)
         return search_actions(self.cfg.search, cost_fn, getattr(cost_fn, "R", 1),
-                              ActionDist(self.lo, self.hi, floor=self.cfg.shape_floor), self.rng, iters, samples,
+                              action_dist(self.cfg), self.rng, iters, samples,
                               self.cfg.elite_frac, self.cfg.restarts)
 
     def run(self, on_step=None, **hooks) -> list[dict]:

@@ -556,6 +556,25 @@ def test_goal_range_covers_the_goal_blocks():
         plan.action_ranges(plan.PlanConfig(action_range="wide"))
 
 
+def test_footprint_keeps_rectangles_in_view_and_changes_nothing_else():
+    """At the box's edge a rectangle is cut by the image border down to about a cube's segment,
+    which is why --footprint exists; with it no rectangle is drawn there, and every other draw is
+    the one it would be without."""
+    r = plan.ActionRenderer()
+    px = lambda shape, x: int(r.segment(Block(shape, [x, -0.25, 1.0]))[1].sum())
+    assert px("horizontal_rectangle", 0.0) > 1.7 * px("cube", 0.0)  # in view: about twice a cube
+    assert px("horizontal_rectangle", 1.75) < 1.3 * px("cube", 1.35)  # at the edge: about a cube
+    r.close()
+    dist, dist0 = plan.action_dist(plan.PlanConfig(footprint=True)), plan.action_dist(plan.PlanConfig())
+    for _ in range(2):  # uniform, then fitted to draws that reach the edge
+        a, a0 = dist.sample(np.random.default_rng(1), 2000), dist0.sample(np.random.default_rng(1), 2000)
+        rect = a[:, plan.A_SHAPE] == plan.RECT
+        assert np.abs(a[rect, plan.A_X]).max() <= 1.35 + 1e-9 and np.abs(a0[rect, plan.A_X]).max() > 1.6
+        assert np.array_equal(a[~rect], a0[~rect])
+        edge = a0[np.argsort(-np.abs(a0[:, plan.A_X]))[:200]]
+        dist, dist0 = dist.fit(edge), dist0.fit(edge)
+
+
 def test_bad_search_and_a_budget_too_small_are_one_clear_line():
     with pytest.raises(UserError, match=r"unknown --search 'beam': use one of cem, per-goal, restarts"):
         plan.parse(["--search", "beam"])

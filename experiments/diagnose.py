@@ -23,7 +23,7 @@ import data
 import plan
 import train
 from experiments import common
-from plan import ActionDist, ActionRenderer, Episode, Learned, action_block, action_ranges, block_error
+from plan import ActionDist, ActionRenderer, Episode, Learned, action_block, action_dist, block_error
 
 
 @dataclass
@@ -119,7 +119,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
     model = train.load_model(cfg.checkpoint, cfg.device)
     torch.set_num_threads(cfg.threads)
     learned = {m: Learned(model, m == "ours", cfg.device, cfg.batch) for m in ("ours", "nophysics")}
-    renderer, (lo, hi), rows = ActionRenderer(), action_ranges(cfg), []
+    renderer, rows = ActionRenderer(), []
     for set_dir in data.goal_sets(cfg.goals):
         for j, goal in enumerate(data.load_goals(set_dir)[: cfg.limit or None]):
             rng, blocks = np.random.default_rng([cfg.seed, j]), goal["blocks"]
@@ -137,7 +137,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
                 a_true = data.true_action(blocks[k])[None]  # (1, 8)
                 d_true, g_true = cost(a_true, ours)
                 g_true_np = cost(a_true, nophys)[1]
-                best = search(ours, O_goal[left], ActionDist(lo, hi, floor=cfg.shape_floor), rng, cfg)
+                best = search(ours, O_goal[left], action_dist(cfg), rng, cfg)
                 built = ours.world.drop(ours.placed, action_block(best["x"]), cfg.settle_steps)[-1]
                 ok = any(b.shape == built.shape and block_error(b, built) < cfg.threshold for b in (blocks[i] for i in left))
                 rows.append(dict(set=set_dir.name, id=goal["id"], step=t, d_true=float(d_true[0]), d_best=best["cost"],

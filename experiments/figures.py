@@ -25,7 +25,7 @@ import train
 from data import Block, UserError, World, scene_world
 from experiments import common
 from perceive import segments as to_segments
-from plan import (A_X, A_Z, ActionDist, ActionRenderer, Episode, Learned, PlanConfig, action_block, action_ranges,
+from plan import (A_X, A_Z, ActionRenderer, Episode, Learned, PlanConfig, action_block, action_dist, action_ranges,
                   block_error, cem, frame, goal_views, score_build)
 
 
@@ -105,7 +105,7 @@ def figure_heatmaps(cfg: PlanConfig, model, goal: dict, renderer: ActionRenderer
         ep = Episode(method, goal, cfg, np.random.default_rng(cfg.seed), learned, renderer)
         O_goal = ep.percept(ep.S_goal()[None])[0]  # (N, D)
         cost = lambda a: common.score(ep, a, O_goal)[0].numpy()  # lines 6-12: d_m
-        best = cem(cost, ActionDist(lo, hi, floor=cfg.shape_floor), ep.rng, cfg.iters, cfg.samples, cfg.elite_frac)["x"]
+        best = cem(cost, action_dist(cfg), ep.rng, cfg.iters, cfg.samples, cfg.elite_frac)["x"]
         gx, gz = (np.arange(bins[0]) + 0.5) / bins[0], (np.arange(bins[1]) + 0.5) / bins[1]  # bin centres
         a = np.repeat(best[None], bins[0] * bins[1], 0)
         a[:, A_X] = np.tile(lo[0] + gx * (hi[0] - lo[0]), bins[1])
@@ -143,7 +143,6 @@ def figure_tallest(cfg: PlanConfig, learned: Learned, renderer: ActionRenderer, 
                    samples: int = 150, iters: int = 2) -> np.ndarray:
     """Fig. 9a: maximise the height of a tower.  No goal image: the score of a sample is the highest
     non-black pixel row of f_render(O_bar) of the scene after dropping it (the sky is black)."""
-    lo, hi = action_ranges(cfg)
     rng = np.random.default_rng(cfg.seed)
     world, placed, row = scene_world(n_blocks, cfg.shadows), [], []
     model = learned.model
@@ -159,7 +158,7 @@ def figure_tallest(cfg: PlanConfig, learned: Learned, renderer: ActionRenderer, 
             top = torch.where(lit.any(2), torch.arange(64).expand(len(a), 64), 64).amin(1)  # first lit row from the top
             return top.numpy().astype(float)  # lower row index = taller
 
-        best = cem(cost, ActionDist(lo, hi, floor=cfg.shape_floor), rng, iters, samples, cfg.elite_frac)["x"]
+        best = cem(cost, action_dist(cfg), rng, iters, samples, cfg.elite_frac)["x"]
         seg, mask = renderer.segment(action_block(best))
         pred = predicted_outcome(learned, seg, mask, S_curr)
         placed = world.drop(placed, action_block(best), cfg.settle_steps)
@@ -179,7 +178,6 @@ def figure_stabilise(cfg: PlanConfig, learned: Learned, renderer: ActionRenderer
     seg_g, mask_g = renderer.segment(target)
     model = learned.model
     o_goal = model.percept(to_segments(seg_g, mask_g[None])[None])[0, 0]  # (D,)
-    lo, hi = action_ranges(cfg)
     rng = np.random.default_rng(cfg.seed)
 
     def cost(a):  # a (M, k, 8)
@@ -189,7 +187,7 @@ def figure_stabilise(cfg: PlanConfig, learned: Learned, renderer: ActionRenderer
             O_prev = model.physics(torch.cat([o, O_prev], 1), None)  # the new block first
         return (O_prev[:, 0] - o_goal).norm(dim=1).numpy()
 
-    dist = ActionDist(lo, hi, k=k, floor=cfg.shape_floor)
+    dist = action_dist(cfg, k)
     best = cem(cost, dist, rng, cfg.iters, max(cfg.samples // 2, 20), cfg.elite_frac)["x"]  # (k, 8)
     world, placed = scene_world(k, cfg.shadows), []
     row = [np.where(mask_g[..., None], seg_g, 0).astype(np.uint8)]

@@ -54,7 +54,7 @@ class Table1Config(plan.PlanConfig):
 
 
 REUSE_KEYS = ("checkpoint", "search", "restarts", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples",
-              "action_range", "seed", "threshold", "goal_source", "extra_terms", "w_obs", "w_move", "extra_frac")
+              "action_range", "footprint", "seed", "threshold", "goal_source", "extra_terms", "w_obs", "w_move", "extra_frac")
 
 
 def covers(made: dict, want: dict) -> bool:
@@ -146,7 +146,7 @@ def table(cfg: Table1Config, path: str = "") -> str:
                            seconds_per_action=sum(r["seconds"] for r in recs) / max(n_act, 1),
                            closed_loop=closed_loop.shares(recs, cfg.threshold), curve=plan.accuracy_curve(recs))
     budget = (f"--search {cfg.search} unless named, CEM {cfg.iters}x{cfg.samples}, oracles {cfg.oracle_iters}x"
-              f"{cfg.oracle_samples}, --action-range {cfg.action_range}, "
+              f"{cfg.oracle_samples}, --action-range {cfg.action_range}{' --footprint' if cfg.footprint else ''}, "
               f"{'all' if not cfg.limit else cfg.limit} goals/set from goal {cfg.first}")
     head = ("| | paper | all | " + " | ".join(s.name for s in sets)
             + " | s/action | closed-loop first error of the failed builds |")
