@@ -172,8 +172,8 @@ class SawyerConfig:
     "poses per block (the paper: 100)"
     embed_steps: int = 12000
     "Adam steps (batch 128) of the embedder (about 25 s; 3,000 and 40,000 built fewer goals: README, Sec. 4)"
-    embed_seconds: float = 120.0
-    "wall-clock cap on the embedder's training"
+    embed_seconds: float = 0.0
+    "wall-clock cap on the embedder's training (0 = none: with a cap the fit, and so the builds, depend on machine load)"
     mask_pairs: int = 1200
     "training pairs whose masks the nearest-neighbour step searches (generated once into data/sawyer_masks_N)"
     threshold: float = 0.2
@@ -592,10 +592,11 @@ def embedder_targets(views: dict, learned, seg: SegConfig, index, oracle: bool =
     return views["actions"][keep], o
 
 
-def train_embedder(actions: np.ndarray, o: torch.Tensor, seconds: float = 120.0, steps: int = 3000, seed: int = 0,
+def train_embedder(actions: np.ndarray, o: torch.Tensor, seconds: float = 0.0, steps: int = 3000, seed: int = 0,
                    quiet: bool = False) -> tuple[Embedder, list[float]]:
     """Fit f_embedder(a) to o by mean squared error with Adam (lr 1e-3, batch 128), for ``steps``
-    or ``seconds``.  Returns the model and the loss every 100 steps (first = before training)."""
+    (or until ``seconds`` of wall clock, when > 0).  Returns the model and the loss every 100 steps
+    (first = before training)."""
     torch.manual_seed(seed)
     Y = o.float()
     f = Embedder(o.shape[1], mean=Y.mean(0), std=Y.std(0).clamp_min(1e-3 * float(Y.std())))
@@ -614,7 +615,7 @@ def train_embedder(actions: np.ndarray, o: torch.Tensor, seconds: float = 120.0,
         if (step + 1) % 100 == 0:
             with torch.no_grad():
                 losses.append(float(((f(X) - Y) ** 2).mean()))
-            if time.time() - t0 > seconds:
+            if seconds > 0 and time.time() - t0 > seconds:
                 break
     if not quiet:
         print(f"embedder: {len(X)} views, {step + 1} steps in {time.time() - t0:.0f}s, "
