@@ -91,7 +91,7 @@ class PlanConfig:
     "the box actions are drawn from: train (the training data's held block, TRAIN_RANGE; default: it builds more, README section 3) | goals (where goal blocks lie, GOAL_RANGE)"
     shape_floor: float = 0.02
     "CEM: no shape's probability drops below this"
-    footprint: bool = False
+    footprint: bool = True
     "x bounds per shape: a block's footprint stays where a cube's can be in the box (rectangles |x| <= 1.35 in train); at the box edge a rectangle is cut by the image border and its segment passes for a cube's (README section 3)"
     settle_steps: int = 1000
     "physics steps after a release (1000 = 2 s, the original's horizon; stops early at rest)"
@@ -298,7 +298,7 @@ def x_margins(cfg: PlanConfig) -> np.ndarray:
     of a block at y = 0: the camera at y = 5 with fovy 45), and its visible segment is the size of a
     cube's; no goal rectangle lies beyond |x| = 1.11 (README section 3).
 
-    >>> x_margins(PlanConfig(footprint=True)).tolist(), x_margins(PlanConfig()).tolist()
+    >>> x_margins(PlanConfig()).tolist(), x_margins(PlanConfig(footprint=False)).tolist()
     ([0.0, 0.4, 0.0], [0.0, 0.0, 0.0])
     """
     return np.array([HALF[s][0] - HALF["cube"][0] if cfg.footprint else 0.0 for s in SHAPES])

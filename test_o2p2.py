@@ -532,7 +532,7 @@ def test_search_cem_reproduces_the_recorded_actions():
     re-recorded with the new ones."""
     goal = data.load_goals(GOALS / "bridge")[0]
     goal = {**goal, "blocks": goal["blocks"][:2], "masks": goal["masks"][:2]}
-    cfg = plan.PlanConfig(iters=2, samples=50, threads=1, search="cem", action_range="train")
+    cfg = plan.PlanConfig(iters=2, samples=50, threads=1, search="cem", action_range="train", footprint=False)
     torch.set_num_threads(1)
     ep = plan.Episode("ours", goal, cfg, np.random.default_rng([0, 0]), plan.Learned(train.load_model(cfg.checkpoint)),
                       plan.ActionRenderer())
@@ -565,7 +565,7 @@ def test_footprint_keeps_rectangles_in_view_and_changes_nothing_else():
     assert px("horizontal_rectangle", 0.0) > 1.7 * px("cube", 0.0)  # in view: about twice a cube
     assert px("horizontal_rectangle", 1.75) < 1.3 * px("cube", 1.35)  # at the edge: about a cube
     r.close()
-    dist, dist0 = plan.action_dist(plan.PlanConfig(footprint=True)), plan.action_dist(plan.PlanConfig())
+    dist, dist0 = plan.action_dist(plan.PlanConfig()), plan.action_dist(plan.PlanConfig(footprint=False))
     for _ in range(2):  # uniform, then fitted to draws that reach the edge
         a, a0 = dist.sample(np.random.default_rng(1), 2000), dist0.sample(np.random.default_rng(1), 2000)
         rect = a[:, plan.A_SHAPE] == plan.RECT

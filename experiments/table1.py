@@ -28,7 +28,7 @@ from experiments import closed_loop
 from experiments.common import tower_sets
 from plan import run
 
-PLAN_DEFAULTS = asdict(plan.PlanConfig())  # what a summary written before a field existed ran with
+PLAN_DEFAULTS = {**asdict(plan.PlanConfig()), "footprint": False}  # what a summary written before a field existed ran with
 TABLE_NAMES = {"nophysics": "No physics", "ours": "Ours", "oracle-pixels": "Oracle (pixels)",
                "oracle-objects": "Oracle (objects)"}
 PAPER_TABLE1 = {"nophysics": 0, "savp": 24, "ours": 76, "oracle-pixels": 71, "oracle-objects": 92}
