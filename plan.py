@@ -335,7 +335,8 @@ class ActionDist:
     """CEM's sampling distribution over k actions at once (k = 1 for Algorithm 1): per action a
     categorical over the shape (never below ``floor``) and a clipped diagonal Gaussian over
     (x, y, z, yaw, r, g, b).  Unfitted, it is uniform: Algorithm 1's line 5.  The rectangle keeps
-    its long axis along x (yaw 0), as in the training data.  Samples: (m, 8), or (m, k, 8) for k > 1.
+    its long axis along x (yaw 0), as in the training data.  ``x_margin`` (per shape, ``x_margins``)
+    narrows each shape's x bounds.  Samples: (m, 8), or (m, k, 8) for k > 1.
 
     >>> d = ActionDist(np.zeros(7), np.ones(7)); a = d.sample(np.random.default_rng(0), 4); a.shape
     (4, 8)
@@ -361,7 +362,7 @@ class ActionDist:
                 a[:, j, A_X:] = np.clip(rng.normal(self.mean[j], self.std[j], (m, 7)), self.lo, self.hi)
         a[..., A_YAW] = np.where(a[..., A_SHAPE] == RECT, 0.0, a[..., A_YAW])
         if self.x_margin.any():  # --footprint: each shape's own x bounds (the same draws, so margins 0 change nothing)
-            mx = self.x_margin[a[..., A_SHAPE].astype(int)]  # (m,) or (m, k)
+            mx = self.x_margin[a[..., A_SHAPE].astype(int)]  # (m, k) each draw's margin
             x0, x1 = self.lo[0], self.hi[0]
             if self.mean is None:  # uniform: squeeze [x0, x1] into [x0 + mx, x1 - mx]
                 x = x0 + mx + (a[..., A_X] - x0) * (x1 - x0 - 2 * mx) / (x1 - x0)
