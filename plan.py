@@ -779,7 +779,6 @@ class Episode:
         n = len(goal["blocks"])
         self.world = scene_world(n, cfg.shadows)  # the real world: line 15 and line 3
         self.placed: list[Block] = []
-        self.lo, self.hi = action_ranges(cfg)
 
     def S_goal(self) -> torch.Tensor:
         img, masks = goal_views(self.goal, self.cfg)
