@@ -508,9 +508,35 @@ def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4, of
     return dict(I0=I0, I1=I1, M0=M0, M1=M1, S0=S0, S1=S1, steps=steps_rest + steps_drop, tries=tries)
 
 
-def pad_pair(p: dict) -> dict:
+def drop_pair(world: World, placed: list[Block], held: Block, settle_steps: int = 1000) -> dict:
+    """One (I0, I1) pair of a given state: ``held`` mid-air over the ``placed`` blocks (I0), then
+    released and settled (I1), exactly as ``sample_pair`` makes them (held block first).  The pose
+    is raised by 0.05 until it overlaps nothing, as ``World.drop`` does for the planner's actions.
+    Planning visits such states (experiments/planner_pairs.py collects them for training).
+
+    >>> w = scene_world(2); p = drop_pair(w, [Block("cube", [0, 0, -0.1])], Block("cube", [0, 0, 1.5]))
+    >>> len(p["S0"]), round(float(p["S1"][0].pos[2]), 1)   # the held cube lands on the other: -0.1 + 0.8
+    (2, 0.7)
+    """
+    held = Block(held.shape, held.pos.copy(), held.quat, held.rgb)
+    world.reset([held] + list(placed))
+    world.hold(0)
+    while world.overlaps(0, margin=1e-3) and held.pos[2] < 8:
+        held.pos[2] += 0.05
+        world.set_block(0, held)
+        world.hold(0)
+    I0, M0, S0 = world.render(), world.masks(), world.blocks()
+    world.release(0)
+    steps = world.settle(max_steps=settle_steps)
+    I1, M1, S1 = world.render(), world.masks(), world.blocks()
+    return dict(I0=I0, I1=I1, M0=M0, M1=M1, S0=S0, S1=S1, steps=steps, tries=1)
+
+
+def pad_pair(p: dict, K: int = K) -> dict:
     """Pad one ``sample_pair`` result to K objects: the arrays stored in a shard."""
     n = len(p["S0"])
+    if n > K:
+        raise UserError(f"a pair of {n} objects does not fit a dataset of K = {K} objects per scene")
     out = {"I0": p["I0"], "I1": p["I1"], "valid": np.arange(K) < n,
            "M0": np.zeros((K, IMG, IMG), bool), "M1": np.zeros((K, IMG, IMG), bool),
            "shape": np.full(K, -1, np.int8), "rgb": np.zeros((K, 3), np.float32)}
@@ -560,11 +586,16 @@ def _gen_shard(args) -> tuple[int, float, int]:
         p = sample_pair(world, np.random.default_rng([cfg.seed, i]), off_support=cfg.off_support)
         steps += p["steps"]
         pairs.append(pad_pair(p))
+    write_shard(path, pairs)
+    return idx, hi - lo, steps
+
+
+def write_shard(path, pairs: list[dict]) -> None:
+    """Padded pairs (``pad_pair``) as one shard file, atomically; masks stored as bits."""
     arrays = {k: np.stack([p[k] for p in pairs]) for k in pairs[0]}
     arrays["M0"] = np.packbits(arrays["M0"], axis=-1)  # (S, K, 64, 8): masks stored as bits
     arrays["M1"] = np.packbits(arrays["M1"], axis=-1)
     atomic_write(path, lambda p: np.savez(open(p, "wb"), **arrays))
-    return idx, hi - lo, steps
 
 
 _WORLD = None
@@ -651,6 +682,9 @@ def load_dataset(folder) -> dict[str, np.ndarray]:
         raise UserError(f"no dataset at {folder} (no config.json): make one with "
                         f"`python data.py --out {folder}` (or --tiny)")
     cfg = json.loads((folder / "config.json").read_text())
+    if "files" in cfg:  # a dataset of planner builds (experiments/planner_pairs.py): shards of any size
+        return {k: np.concatenate([q[k] for q in map(load_shard, [folder / f for f in cfg["files"]])])
+                for k in load_shard(folder / cfg["files"][0])} if cfg["files"] else _empty(folder)
     paths = shard_paths(DataConfig(n=cfg["n"], shard=cfg["shard"], out=str(folder)))
     missing = [i for i, p in enumerate(paths) if not p.exists()]
     if missing:
@@ -665,6 +699,30 @@ def load_dataset(folder) -> dict[str, np.ndarray]:
             raise UserError(f"corrupt shard {p} ({type(e).__name__}): delete it and rerun "
                             f"`python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to remake it")
     return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+
+
+def _empty(folder):
+    raise UserError(f"{folder} holds no pairs yet: let its collection (experiments/planner_pairs.py) write a shard")
+
+
+def pad_objects(d: dict[str, np.ndarray], K: int) -> dict[str, np.ndarray]:
+    """A dataset's arrays with the object axis (axis 1 of valid, masks, shape, rgb, poses) padded
+    to ``K``: datasets of different scene sizes join (train.py --extra-data).
+
+    >>> d = {"I0": np.zeros((2, 64, 64, 3)), "valid": np.ones((2, 5), bool), "shape": np.zeros((2, 5), np.int8)}
+    >>> e = pad_objects(d, 10); e["valid"].shape, int(e["valid"][0].sum()), int(e["shape"][0, -1]), e["I0"].shape
+    ((2, 10), 5, -1, (2, 64, 64, 3))
+    """
+    out = {}
+    for k, a in d.items():
+        if k in ("I0", "I1") or a.ndim < 2 or a.shape[1] == K:
+            out[k] = a
+            continue
+        if a.shape[1] > K:
+            raise UserError(f"cannot pad {k} of {a.shape[1]} objects down to {K}")
+        width = [(0, 0), (0, K - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
+        out[k] = np.pad(a, width, constant_values=-1 if k == "shape" else 0)
+    return out
 
 
 def load_shard(path) -> dict[str, np.ndarray]:

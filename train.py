@@ -362,22 +362,35 @@ class Pairs:
             e = data.load_dataset(extra)
             if ("M1" in e) != ("M1" in d):
                 raise UserError(f"{extra} and {folder} differ in whether they store M1 masks: regenerate the older one")
+            K = max(e["valid"].shape[1], d["valid"].shape[1])  # scenes of the planner's builds hold more blocks
+            e, d = data.pad_objects(e, K), data.pad_objects(d, K)
             d = {k: np.concatenate([e[k], d[k]]) for k in d}
+        self._keep(d, folder)
+
+    @classmethod
+    def from_arrays(cls, d: dict[str, np.ndarray], name: str = "(arrays)") -> "Pairs":
+        """Pairs held in memory (padded arrays as ``data.load_dataset`` returns them)."""
+        self = cls.__new__(cls)
+        self._keep(d, name)
+        return self
+
+    def _keep(self, d: dict, folder: str) -> None:
         self.folder = folder
         self.I0, self.I1, self.M0, self.valid = d["I0"], d["I1"], d["M0"], d["valid"]
         self.M1 = d.get("M1")  # the masks of I1: the probes need them
         self.n = len(self.I0)
 
     def batch(self, idx, device, with_S1: bool = False) -> dict:
-        b = dict(S0=segments(self.I0[idx], self.M0[idx]).to(device),  # (B, N, 3, H, W)
-                 valid=torch.from_numpy(self.valid[idx]).to(device),  # (B, N)
+        N = max(int(self.valid[idx].sum(1).max()), 1)  # objects of the fullest scene: padding past it is cut
+        b = dict(S0=segments(self.I0[idx], self.M0[idx][:, :N]).to(device),  # (B, N, 3, H, W)
+                 valid=torch.from_numpy(self.valid[idx][:, :N]).to(device),  # (B, N)
                  I0=images(self.I0[idx]).to(device), I1=images(self.I1[idx]).to(device))  # (B, 3, H, W)
         if with_S1:
             if self.M1 is None:
                 raise UserError(f"{self.folder} has no M1 masks (the masks of I1), which the probes need: "
                                 f"regenerate it with `python data.py --out {self.folder}`")
-            b["S1"] = segments(self.I1[idx], self.M1[idx]).to(device)  # (B, N, 3, H, W)
-            b["M1"] = torch.from_numpy(self.M1[idx]).to(device)  # (B, N, H, W)
+            b["S1"] = segments(self.I1[idx], self.M1[idx][:, :N]).to(device)  # (B, N, 3, H, W)
+            b["M1"] = torch.from_numpy(self.M1[idx][:, :N]).to(device)  # (B, N, H, W)
         return b
 
 
