@@ -3,71 +3,66 @@
     python data.py --tiny                          # 1024 pairs into data/tiny, about a minute on 2 cores
     python data.py --n 60000 --out data/train      # the paper's training set
 
-(Is our world the authors' world?  ``python -m experiments.compare_goals``; README, section 1.)
-
 The paper: "we simulated dropping a block on top of a platform containing up to four other blocks
 ... 60,000 training images using the MuJoCo simulator ... ground truth segmentations corresponding
 to visible portions of objects". Each training pair is (I0, I1): I0 shows one block held mid-air
 above 1-4 settled blocks, I1 shows the scene after the held block was released and everything
-came to rest. The facts below come from the authors' generator (summarised in goals/README.md).
+came to rest. The facts below come from the authors' generator; goals/README.md summarises them,
+and ``python -m experiments.compare_goals --goals goals`` checks them by re-rendering the authors'
+goal towers in this world (results/compare_goals.txt).
 
 Scene (world frame: x right, y away from the camera is negative, z up)
 - physics: timestep 0.002 s, MuJoCo's default contacts; gravity -9.81 z.
 - camera at (0, 5, 1), euler (-1.57, 0, 0), fovy 45: it looks along -y. Its up vector is world -z,
   so every rendered image is flipped vertically (``render``).
 - lights: diffuse 1.5, direction (0, -1, 0), at (0, 4, 4) and (0, 4, 1); MuJoCo's default headlight.
-- floor: plane at z = -0.5, 10 x 10 (its far edge shows at y = -5), rgba 0.9, material emission 0.25.  Invisible walls (they collide, they
-  are never drawn): y = -4 behind the blocks, x = -3 and x = +3 at the sides.
+- floor: plane at z = -0.5, 10 x 10 (its far edge shows at y = -5), rgba 0.9, material emission
+  0.25.  Invisible walls (they collide, they are never drawn): y = -4 behind the blocks, x = -3 and
+  x = +3 at the sides.
 - materials: the sampled rgb, specular 0, shininess 0, emission 0.25.
-- shapes (meshes, body frame at the bounding-box centre):
-  cube 0.8 x 0.8 x 0.8;  horizontal_rectangle 1.6 x 0.8 x 0.8 (long axis x);
-  tetrahedron -- the paper's "triangle", a square pyramid with a 0.8 x 0.8 base and height 0.8,
-  its mesh raised PYRAMID_LIFT = 0.007 in its frame: fitted to the goal images (the json pyramids
-  rest lower than the cubes do; air-triangle mask IoU 0.979 -> 0.994, results/compare_goals.txt).
+- shapes (meshes, body frame at the bounding-box centre; their names: ``SHAPES``):
+  cube 0.8 x 0.8 x 0.8;  horizontal_rectangle 1.6 x 0.8 x 0.8 (long axis x);  tetrahedron, a
+  0.8 x 0.8 base and height 0.8, its mesh raised TETRAHEDRON_LIFT = 0.007 in its frame: fitted to
+  the goal images (the json tetrahedra rest lower than the cubes do; air-triangle mask IoU
+  0.979 -> 0.994, results/compare_goals.txt).
 - images: rendered at 128 x 128 and downsampled (antialiased bilinear, kernel [1 3 3 1]/8) to 64.
   A block's visible mask is its id in MuJoCo's segmentation render at 128, downsampled the same
   way, then > 0 (this reproduces the original's one-pixel dilation).
 
 Sampling one pair (``sample_pair``)
 - 1-4 resting blocks, shapes uniform; x ~ U[-0.5, 0.5], y ~ U[-0.5, 0], started as a column at
-  z = 0, 1, 2, ...; yaw ~ U[0, pi] for cubes and pyramids, 0 for the rectangle;
+  z = 0, 1, 2, ...; yaw ~ U[0, pi] for cubes and tetrahedra, 0 for the rectangle;
   colour HSV with H ~ U[0, 1], S ~ U[0.5, 1], V ~ U[0.5, 1].
 - the resting blocks settle (cap 2000 steps) while the held block is kept out of the way.
 - the held block: half the time above a random resting block, otherwise x ~ U[-1.75, 1.75],
   y ~ U[-0.5, 0], z ~ U[0, 3]; resampled until it overlaps nothing.  I0 is rendered now.
   Beyond the paper, ``--off-support F`` first puts a share F of held blocks above a resting block
-  but 0.3-1.0 off its centre, so that more of them tip or slide off (``sample_pair``).
+  but 0.3-1.0 off its centre, so that more of them tip or slide off.
 - release and settle (cap 1000 steps = 2 s, the original's fixed horizon); I1 is rendered.
 
 Steady state (``World.settle``): every active block's linear and angular speed (|qvel| of its free
 joint, m/s and rad/s) stays below ``STEADY_TOL`` = 0.005 for ``STEADY_PATIENCE`` = 50 consecutive
-steps (0.1 s; checked every 10 steps), or the step cap is reached.  The original simply ran a fixed number of steps; the
-early stop gives the same resting state (the speeds are ~0) at a third of the cost.
+steps (0.1 s; checked every 10 steps), or the step cap is reached.  The original simply ran a
+fixed number of steps; the early stop gives the same resting state (the speeds are ~0) at a third
+of the cost.
 
 Stored per pair, padded to K = 5 objects with ``valid``: I0, I1 (uint8 64x64x3); M0, M1 visible
 masks (K, 64, 64); shape id, pos, quat (w, x, y, z) in both; rgb.  The held block is object 0.
 
-The world is also what planning acts in (Sec. 2.5, Algorithm 1, line 15): ``World.drop`` releases
-a block among placed ones, ``random_goal`` makes new goal structures, ``true_action`` is the action
-that rebuilds a goal block.  At the end, under their own banner, are the tools every script
-shares (the dataclass -> argparse ``cli``, ``Progress``, atomic writes, a PNG codec, ``UserError``):
-plumbing, not part of the paper.
+The file follows that order: the scene and ``World`` (physics, rendering, masks), sampling a pair,
+storing pairs (shards, generation, resume, loading), then the goals.  The world is also what
+planning acts in (Sec. 2.5, Algorithm 1, line 15): ``World.drop`` releases a block among placed
+ones, ``random_goal`` makes new goal structures, ``true_action`` is the action that rebuilds a goal
+block.  The plumbing every script shares (``cli``, ``Progress``, atomic writes, a PNG codec,
+``UserError``) is util.py.
 """
 from __future__ import annotations
 
-import argparse
-import ast
 import colorsys
 import dataclasses
-import inspect
 import json
 import os
-import random
-import struct
-import sys
 import time
-import zlib
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,6 +71,13 @@ if not os.environ.get("MUJOCO_GL"):  # must happen before `import mujoco`
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+# re-exported: the scripts still call data.cli, data.UserError, data.write_png, ... (they live in util.py)
+from util import (Progress, Timers, UserError, atomic_write, cli, field_docs, fmt_time,  # noqa: E402, F401
+                  image_grid, main_guard, png_bytes, read_png, seed_everything, write_json, write_png)
+
+# The shapes.  "tetrahedron" is the data's name, kept because the goal json files use it; the
+# paper calls it "triangle" (accepted as an alias); and it is in fact a square pyramid, a 0.8 x 0.8
+# base and height 0.8 (``_vertices``).  The code calls it tetrahedron throughout.
 SHAPES = ("cube", "horizontal_rectangle", "tetrahedron")  # shape id = index here
 SHAPE_ALIASES = {"triangle": "tetrahedron", "rectangle": "horizontal_rectangle"}
 HALF = {"cube": (0.4, 0.4, 0.4), "horizontal_rectangle": (0.8, 0.4, 0.4), "tetrahedron": (0.4, 0.4, 0.4)}
@@ -86,7 +88,7 @@ FLOOR_Z = -0.5
 STEADY_TOL = 0.005    # m/s and rad/s
 STEADY_PATIENCE = 50  # steps (0.1 s) every speed must stay under STEADY_TOL
 PARK_Y = 60.0         # unused blocks float (gravity compensated) behind the camera
-PYRAMID_LIFT = 0.007  # the pyramid's mesh sits this much above its bounding-box centre (fitted to the goal pngs)
+TETRAHEDRON_LIFT = 0.007  # its mesh sits this much above its bounding-box centre (fitted to the goal pngs)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -122,9 +124,9 @@ def yaw_quat(yaw: float) -> np.ndarray:
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
 
-def _vertices(shape: str, lift: float = PYRAMID_LIFT) -> str:
+def _vertices(shape: str, lift: float = TETRAHEDRON_LIFT) -> str:
     hx, hy, hz = HALF[shape]
-    if shape == "tetrahedron":  # square pyramid, frame at the bounding-box centre, the mesh raised by `lift`
+    if shape == "tetrahedron":  # a square pyramid, frame at the bounding-box centre, the mesh raised by `lift`
         v = [(sx * hx, sy * hy, lift - hz) for sx in (-1, 1) for sy in (-1, 1)] + [(0, 0, lift + hz)]
     else:
         v = [(sx * hx, sy * hy, sz * hz) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
@@ -152,7 +154,7 @@ class Scene:
     actuators: str = ""
 
 
-def scene_xml(capacity: dict[str, int], pyramid_lift: float = PYRAMID_LIFT, scene: Scene = Scene()) -> str:
+def scene_xml(capacity: dict[str, int], tetrahedron_lift: float = TETRAHEDRON_LIFT, scene: Scene = Scene()) -> str:
     """MJCF of the scene with ``capacity[shape]`` blocks of each shape (unused ones are parked).
 
     >>> mujoco.MjModel.from_xml_string(scene_xml({"cube": 2})).nbody   # the world and two cubes
@@ -166,7 +168,7 @@ def scene_xml(capacity: dict[str, int], pyramid_lift: float = PYRAMID_LIFT, scen
             mats.append(f'<material name="m_{n}" rgba="0.5 0.5 0.5 1" {scene.block_material}/>')
             bodies.append(f'<body name="{n}" pos="{len(bodies) * 3} {PARK_Y} 0" gravcomp="1"><freejoint/>'
                           f'<geom name="{n}" type="mesh" mesh="{s}" material="m_{n}"{density}/></body>')
-    meshes = "".join(f'<mesh name="{s}" vertex="{_vertices(s, pyramid_lift)}"/>' for s in SHAPES)
+    meshes = "".join(f'<mesh name="{s}" vertex="{_vertices(s, tetrahedron_lift)}"/>' for s in SHAPES)
     wall = 'rgba="0 0 0 0" group="3"'  # invisible (group 3 is never drawn) but collides
     sides = (f'<geom name="wall_left" type="box" pos="-3.1 0 0" size="0.1 20 20" {wall}/>'
              f'<geom name="wall_right" type="box" pos="3.1 0 0" size="0.1 20 20" {wall}/>') if scene.side_walls else ""
@@ -192,60 +194,9 @@ def scene_xml(capacity: dict[str, int], pyramid_lift: float = PYRAMID_LIFT, scen
 </mujoco>"""
 
 
-def downsample2(x: np.ndarray) -> np.ndarray:
-    """Antialiased bilinear 2x downsample (PIL / torch ``antialias=True``): separable kernel
-    [1, 3, 3, 1] / 8 at stride 2, renormalised at the borders.  (H, W, ...) -> (H/2, W/2, ...).
-
-    >>> downsample2(np.ones((4, 4))).tolist()
-    [[1.0, 1.0], [1.0, 1.0]]
-    """
-    x = np.asarray(x, np.float32)
-
-    def along(a, axis):
-        a = np.moveaxis(a, axis, 0)
-        p = np.concatenate([a[:1] * 0, a, a[:1] * 0], 0)  # zero pad, renormalise below
-        out = p[0:-2:2] * 1 + p[1:-1:2] * 3 + p[2::2] * 3 + p[3::2] * 1
-        wsum = np.full(out.shape[0], 8.0, np.float32)
-        wsum[0] = wsum[-1] = 7.0
-        out = out / wsum.reshape((-1,) + (1,) * (out.ndim - 1))
-        return np.moveaxis(out, 0, axis)
-
-    return along(along(x, 0), 1)
-
-
-def _window_rows(x: np.ndarray, j0: int, j1: int) -> np.ndarray:
-    """Rows j0..j1 of ``downsample2`` along axis 0, computed from the 2(j1-j0)+4 input rows
-    they need, with the same float32 operations (so bit-identical)."""
-    n = x.shape[0]
-    lo, hi = 2 * j0 - 1, 2 * j1 + 3  # input rows 2j-1 .. 2j+2 for each output row j
-    p = x[max(lo, 0):min(hi, n)]
-    if lo < 0 or hi > n:
-        p = np.concatenate([np.zeros((max(-lo, 0),) + x.shape[1:], np.float32), p,
-                            np.zeros((max(hi - n, 0),) + x.shape[1:], np.float32)])
-    out = p[0:-2:2] * 1 + p[1:-1:2] * 3 + p[2::2] * 3 + p[3::2] * 1
-    w = np.full(out.shape[0], 8.0, np.float32)
-    if j0 == 0:
-        w[0] = 7.0
-    if j1 == n // 2 - 1:
-        w[-1] = 7.0
-    return out / w.reshape((-1,) + (1,) * (out.ndim - 1))
-
-
-def downsample2_window(x: np.ndarray, j0, j1, k0, k1) -> np.ndarray:
-    """``downsample2(x)[j0:j1+1, k0:k1+1]`` for (H, W, ...) float32 ``x``, touching only
-    the inputs it needs.
-
-    >>> x = np.random.default_rng(0).random((8, 8, 3)).astype(np.float32)
-    >>> bool((downsample2_window(x, 1, 3, 0, 2) == downsample2(x)[1:4, 0:3]).all())
-    True
-    """
-    c0 = max(2 * k0 - 1, 0)
-    rows = _window_rows(x[:, c0:min(2 * k1 + 3, x.shape[1])], j0, j1)  # along axis 0 first, as downsample2 does
-    full = np.zeros((rows.shape[0], x.shape[1]) + x.shape[2:], np.float32)  # the columns back in place,
-    full[:, c0:c0 + rows.shape[1]] = rows  # so that _window_rows sees the whole axis
-    return _window_rows(full.swapaxes(0, 1), k0, k1).swapaxes(0, 1)
-
-
+# ----------------------------------------------------------------------------------------------
+# ALGO LOGIC: the World: physics, rendering, masks
+# ----------------------------------------------------------------------------------------------
 class World:
     """A MuJoCo block world holding up to ``capacity[shape]`` blocks of each shape.
 
@@ -261,11 +212,11 @@ class World:
     ((1, 64, 64), (64, 64, 3), dtype('uint8'))
     """
 
-    def __init__(self, capacity: dict[str, int] | int = 5, shadows: bool = False, pyramid_lift: float = PYRAMID_LIFT,
-                 scene: Scene = Scene()):
+    def __init__(self, capacity: dict[str, int] | int = 5, shadows: bool = False,
+                 tetrahedron_lift: float = TETRAHEDRON_LIFT, scene: Scene = Scene()):
         self.capacity = {s: capacity for s in SHAPES} if isinstance(capacity, int) else dict(capacity)
-        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.capacity, pyramid_lift, scene))
-        self.pyramid_lift = pyramid_lift
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.capacity, tetrahedron_lift, scene))
+        self.tetrahedron_lift = tetrahedron_lift
         self.data = mujoco.MjData(self.model)
         self.slots = {s: [self.model.body(f"{s}_{i}").id for i in range(self.capacity.get(s, 0))] for s in SHAPES}
         self.renderer = None
@@ -421,6 +372,73 @@ class World:
             self.renderer = None
 
 
+WORLDS: dict[tuple, World] = {}  # scene_world's cache, keyed by (n, shadows); plan.oracle_world's too
+
+
+def scene_world(n: int, shadows: bool = False) -> World:
+    """A World that fits n blocks of any shapes, kept in ``WORLDS`` (compiling one costs milliseconds)."""
+    key = (n, shadows)
+    if key not in WORLDS:
+        WORLDS[key] = World({s: max(n, 1) for s in SHAPES}, shadows=shadows)
+    return WORLDS[key]
+
+
+# ----------------------------------------------------------------------------------------------
+# ALGO LOGIC: images and masks, rendered at 128 and downsampled to 64
+# ----------------------------------------------------------------------------------------------
+def downsample2(x: np.ndarray) -> np.ndarray:
+    """Antialiased bilinear 2x downsample (PIL / torch ``antialias=True``): separable kernel
+    [1, 3, 3, 1] / 8 at stride 2, renormalised at the borders.  (H, W, ...) -> (H/2, W/2, ...).
+
+    >>> downsample2(np.ones((4, 4))).tolist()
+    [[1.0, 1.0], [1.0, 1.0]]
+    """
+    x = np.asarray(x, np.float32)
+
+    def along(a, axis):
+        a = np.moveaxis(a, axis, 0)
+        p = np.concatenate([a[:1] * 0, a, a[:1] * 0], 0)  # zero pad, renormalise below
+        out = p[0:-2:2] * 1 + p[1:-1:2] * 3 + p[2::2] * 3 + p[3::2] * 1
+        wsum = np.full(out.shape[0], 8.0, np.float32)
+        wsum[0] = wsum[-1] = 7.0
+        out = out / wsum.reshape((-1,) + (1,) * (out.ndim - 1))
+        return np.moveaxis(out, 0, axis)
+
+    return along(along(x, 0), 1)
+
+
+def _window_rows(x: np.ndarray, j0: int, j1: int) -> np.ndarray:
+    """Rows j0..j1 of ``downsample2`` along axis 0, computed from the 2(j1-j0)+4 input rows
+    they need, with the same float32 operations (so bit-identical)."""
+    n = x.shape[0]
+    lo, hi = 2 * j0 - 1, 2 * j1 + 3  # input rows 2j-1 .. 2j+2 for each output row j
+    p = x[max(lo, 0):min(hi, n)]
+    if lo < 0 or hi > n:
+        p = np.concatenate([np.zeros((max(-lo, 0),) + x.shape[1:], np.float32), p,
+                            np.zeros((max(hi - n, 0),) + x.shape[1:], np.float32)])
+    out = p[0:-2:2] * 1 + p[1:-1:2] * 3 + p[2::2] * 3 + p[3::2] * 1
+    w = np.full(out.shape[0], 8.0, np.float32)
+    if j0 == 0:
+        w[0] = 7.0
+    if j1 == n // 2 - 1:
+        w[-1] = 7.0
+    return out / w.reshape((-1,) + (1,) * (out.ndim - 1))
+
+
+def downsample2_window(x: np.ndarray, j0, j1, k0, k1) -> np.ndarray:
+    """``downsample2(x)[j0:j1+1, k0:k1+1]`` for (H, W, ...) float32 ``x``, touching only
+    the inputs it needs.
+
+    >>> x = np.random.default_rng(0).random((8, 8, 3)).astype(np.float32)
+    >>> bool((downsample2_window(x, 1, 3, 0, 2) == downsample2(x)[1:4, 0:3]).all())
+    True
+    """
+    c0 = max(2 * k0 - 1, 0)
+    rows = _window_rows(x[:, c0:min(2 * k1 + 3, x.shape[1])], j0, j1)  # along axis 0 first, as downsample2 does
+    full = np.zeros((rows.shape[0], x.shape[1]) + x.shape[2:], np.float32)  # the columns back in place,
+    full[:, c0:c0 + rows.shape[1]] = rows  # so that _window_rows sees the whole axis
+    return _window_rows(full.swapaxes(0, 1), k0, k1).swapaxes(0, 1)
+
 
 def visible_masks(seg: np.ndarray, geoms: np.ndarray) -> np.ndarray:
     """The one mask rule: each geom's pixels in a segmentation render at 128 (geom id per pixel,
@@ -442,17 +460,6 @@ def render_segment(world: World, block: Block) -> tuple[np.ndarray, np.ndarray]:
     world.reset([block])
     mask = world.masks()[0]  # (64, 64)
     return world.render() * mask[..., None], mask
-
-
-WORLDS: dict[tuple, World] = {}  # scene_world's cache, keyed by (n, shadows); plan.oracle_world's too
-
-
-def scene_world(n: int, shadows: bool = False) -> World:
-    """A World that fits n blocks of any shapes, kept in ``WORLDS`` (compiling one costs milliseconds)."""
-    key = (n, shadows)
-    if key not in WORLDS:
-        WORLDS[key] = World({s: max(n, 1) for s in SHAPES}, shadows=shadows)
-    return WORLDS[key]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -532,26 +539,8 @@ def drop_pair(world: World, placed: list[Block], held: Block, settle_steps: int 
     return dict(I0=I0, I1=I1, M0=M0, M1=M1, S0=S0, S1=S1, steps=steps, tries=1)
 
 
-def pad_pair(p: dict, K: int = K) -> dict:
-    """Pad one ``sample_pair`` result to K objects: the arrays stored in a shard."""
-    n = len(p["S0"])
-    if n > K:
-        raise UserError(f"a pair of {n} objects does not fit a dataset of K = {K} objects per scene")
-    out = {"I0": p["I0"], "I1": p["I1"], "valid": np.arange(K) < n,
-           "M0": np.zeros((K, IMG, IMG), bool), "M1": np.zeros((K, IMG, IMG), bool),
-           "shape": np.full(K, -1, np.int8), "rgb": np.zeros((K, 3), np.float32)}
-    out["M0"][:n], out["M1"][:n] = p["M0"], p["M1"]
-    for t in "01":
-        out["pos" + t], out["quat" + t] = np.zeros((K, 3), np.float32), np.zeros((K, 4), np.float32)
-        for k, b in enumerate(p["S" + t]):
-            out["pos" + t][k], out["quat" + t][k] = b.pos, b.quat
-    for k, b in enumerate(p["S0"]):
-        out["shape"][k], out["rgb"][k] = SHAPES.index(b.shape), b.rgb
-    return out
-
-
 # ----------------------------------------------------------------------------------------------
-# Plumbing: shards on disk, generation with workers, resume, loading
+# Storing pairs: padded, in shards, generated by workers, resumed, loaded
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class DataConfig:
@@ -577,6 +566,46 @@ _STORED = ("n", "seed", "shard", "shadows", "off_support")  # config fields writ
 _DEFINING = ("n", "seed", "shadows", "off_support")  # those that define the data (the shard size is only its layout)
 
 
+def pad_pair(p: dict, K: int = K) -> dict:
+    """Pad one ``sample_pair`` result to K objects: the arrays stored in a shard."""
+    n = len(p["S0"])
+    if n > K:
+        raise UserError(f"a pair of {n} objects does not fit a dataset of K = {K} objects per scene")
+    out = {"I0": p["I0"], "I1": p["I1"], "valid": np.arange(K) < n,
+           "M0": np.zeros((K, IMG, IMG), bool), "M1": np.zeros((K, IMG, IMG), bool),
+           "shape": np.full(K, -1, np.int8), "rgb": np.zeros((K, 3), np.float32)}
+    out["M0"][:n], out["M1"][:n] = p["M0"], p["M1"]
+    for t in "01":
+        out["pos" + t], out["quat" + t] = np.zeros((K, 3), np.float32), np.zeros((K, 4), np.float32)
+        for k, b in enumerate(p["S" + t]):
+            out["pos" + t][k], out["quat" + t][k] = b.pos, b.quat
+    for k, b in enumerate(p["S0"]):
+        out["shape"][k], out["rgb"][k] = SHAPES.index(b.shape), b.rgb
+    return out
+
+
+def write_shard(path, pairs: list[dict]) -> None:
+    """Padded pairs (``pad_pair``) as one shard file, atomically; masks stored as bits."""
+    arrays = {k: np.stack([p[k] for p in pairs]) for k in pairs[0]}
+    arrays["M0"] = np.packbits(arrays["M0"], axis=-1)  # (S, K, 64, 8): masks stored as bits
+    arrays["M1"] = np.packbits(arrays["M1"], axis=-1)
+    atomic_write(path, lambda p: np.savez(open(p, "wb"), **arrays))
+
+
+def load_shard(path) -> dict[str, np.ndarray]:
+    """One shard's arrays, masks unpacked to bool (P, K, 64, 64)."""
+    with np.load(path) as z:
+        out = {k: z[k] for k in z.files}
+    for m in ("M0", "M1"):
+        if m in out:  # a dataset may lack M1 (the probes then say so)
+            out[m] = np.unpackbits(out[m], axis=-1, count=IMG).astype(bool)
+    return out
+
+
+def shard_paths(cfg: DataConfig) -> list[Path]:
+    return [Path(cfg.out) / f"shard_{i:05d}.npz" for i in range((cfg.n + cfg.shard - 1) // cfg.shard)]
+
+
 def _gen_shard(args) -> tuple[int, float, int]:
     cfg, lift, idx, path = args
     world = _worker_world(cfg.shadows, lift)
@@ -590,26 +619,14 @@ def _gen_shard(args) -> tuple[int, float, int]:
     return idx, hi - lo, steps
 
 
-def write_shard(path, pairs: list[dict]) -> None:
-    """Padded pairs (``pad_pair``) as one shard file, atomically; masks stored as bits."""
-    arrays = {k: np.stack([p[k] for p in pairs]) for k in pairs[0]}
-    arrays["M0"] = np.packbits(arrays["M0"], axis=-1)  # (S, K, 64, 8): masks stored as bits
-    arrays["M1"] = np.packbits(arrays["M1"], axis=-1)
-    atomic_write(path, lambda p: np.savez(open(p, "wb"), **arrays))
-
-
 _WORLD = None
 
 
 def _worker_world(shadows: bool, lift: float) -> World:
     global _WORLD
-    if _WORLD is None or (_WORLD.shadows, _WORLD.pyramid_lift) != (shadows, lift):
-        _WORLD = World(K, shadows=shadows, pyramid_lift=lift)
+    if _WORLD is None or (_WORLD.shadows, _WORLD.tetrahedron_lift) != (shadows, lift):
+        _WORLD = World(K, shadows=shadows, tetrahedron_lift=lift)
     return _WORLD
-
-
-def shard_paths(cfg: DataConfig) -> list[Path]:
-    return [Path(cfg.out) / f"shard_{i:05d}.npz" for i in range((cfg.n + cfg.shard - 1) // cfg.shard)]
 
 
 def generate(cfg: DataConfig) -> None:
@@ -635,11 +652,11 @@ def generate(cfg: DataConfig) -> None:
             raise UserError(f"{out} holds another dataset ({ {k: old.get(k) for k in _DEFINING} }); "
                             f"use another --out, or delete {out} to regenerate")
         cfg = dataclasses.replace(cfg, shard=old.get("shard", cfg.shard))
-        lift = old.get("pyramid_lift", 0.0)  # datasets made before the fit have the pyramid at its centre
+        lift = old.get("pyramid_lift", 0.0)  # the lift's key in config.json; datasets made before the fit: 0
     elif out.exists() and any(out.glob("shard_*.npz")):
         raise UserError(f"{out} has shards but no config.json: use another --out or delete it")
     else:  # pair i comes from Generator([seed, i]) whatever the shard size: cut small jobs so every worker has one
-        cfg, lift = dataclasses.replace(cfg, shard=min(cfg.shard, -(-cfg.n // cfg.workers))), PYRAMID_LIFT
+        cfg, lift = dataclasses.replace(cfg, shard=min(cfg.shard, -(-cfg.n // cfg.workers))), TETRAHEDRON_LIFT
         write_json(out / "config.json", {**{k: getattr(cfg, k) for k in _STORED}, "pyramid_lift": lift})
     todo = [(cfg, lift, i, p) for i, p in enumerate(shard_paths(cfg)) if not p.exists()]
     done = cfg.n - sum(min(cfg.shard, cfg.n - i * cfg.shard) for _, _, i, _ in todo)
@@ -725,18 +742,8 @@ def pad_objects(d: dict[str, np.ndarray], K: int) -> dict[str, np.ndarray]:
     return out
 
 
-def load_shard(path) -> dict[str, np.ndarray]:
-    """One shard's arrays, masks unpacked to bool (P, K, 64, 64)."""
-    with np.load(path) as z:
-        out = {k: z[k] for k in z.files}
-    for m in ("M0", "M1"):
-        if m in out:  # a dataset may lack M1 (the probes then say so)
-            out[m] = np.unpackbits(out[m], axis=-1, count=IMG).astype(bool)
-    return out
-
-
 # ----------------------------------------------------------------------------------------------
-# Goals: the public goal towers (experiments/compare_goals.py checks that we render them as the authors did)
+# Goals: the authors' goal towers, new ones (Sec. 4.3), the action that rebuilds a goal block
 # ----------------------------------------------------------------------------------------------
 def goal_sets(folder) -> list[Path]:
     """``folder`` itself if it holds goals.json, else its sub-folders that do."""
@@ -774,19 +781,17 @@ def load_goals(set_dir) -> list[dict]:
     return goals
 
 
-# ----------------------------------------------------------------------------------------------
-# ALGO LOGIC: planning in this world (Sec. 2.5, 4.3): the action that rebuilds a goal block, new goals
-# ----------------------------------------------------------------------------------------------
-def true_action(b: Block) -> np.ndarray:
-    """The planner's action (shape id, x, y, z, yaw, r, g, b) that drops ``b`` exactly at its pose
-    (yaw read off its quaternion), (8,).
-
-    >>> true_action(Block("cube", [0.5, -0.2, -0.1], yaw_quat(0.3), [1, 0, 0])).round(2).tolist()
-    [0.0, 0.5, -0.2, -0.1, 0.3, 1.0, 0.0, 0.0]
-    """
-    w, x, y, z = b.quat
-    yaw = (2 * np.arctan2(z, w)) % np.pi  # a quarter-turn symmetric block: yaw mod pi is enough
-    return np.array([SHAPES.index(b.shape), *b.pos, 0.0 if b.shape == "horizontal_rectangle" else yaw, *b.rgb])
+def save_goal_set(goals: list[dict], folder) -> Path:
+    """Write goals as a set that ``load_goals`` reads: goals.json, <id>.png, masks.npz."""
+    folder = Path(folder)
+    meta = {"set": folder.name, "source": "data.random_goal", "quat": "w, x, y, z",
+            "goals": [{"id": g["id"], "image": f"{g['id']}.png", "blocks": [b.to_json() for b in g["blocks"]]}
+                      for g in goals]}
+    for g in goals:
+        write_png(folder / f"{g['id']}.png", g["image"])
+    atomic_write(folder / "masks.npz", lambda p: np.savez(open(p, "wb"), **{str(g["id"]): g["masks"] for g in goals}))
+    write_json(folder / "goals.json", meta)
+    return folder
 
 
 def random_goal(rng: np.random.Generator, n_blocks: int, tries: int = 300, moved: float = 0.05,
@@ -805,7 +810,7 @@ def random_goal(rng: np.random.Generator, n_blocks: int, tries: int = 300, moved
     for _ in range(tries):
         if len(blocks) == n_blocks:
             break
-        if fails > 30:  # a dead end (say, pyramids everywhere): start again
+        if fails > 30:  # a dead end (say, tetrahedra everywhere): start again
             blocks, fails = [], 0
         s = shapes[int(rng.integers(len(shapes)))]
         tops = [b for b in blocks if b.shape != "tetrahedron"
@@ -840,276 +845,20 @@ def random_goal(rng: np.random.Generator, n_blocks: int, tries: int = 300, moved
     return {"id": f"random{n_blocks}", "blocks": blocks, "image": world.render(), "masks": world.masks()}
 
 
-def save_goal_set(goals: list[dict], folder) -> Path:
-    """Write goals as a set that ``load_goals`` reads: goals.json, <id>.png, masks.npz."""
-    folder = Path(folder)
-    meta = {"set": folder.name, "source": "data.random_goal", "quat": "w, x, y, z",
-            "goals": [{"id": g["id"], "image": f"{g['id']}.png", "blocks": [b.to_json() for b in g["blocks"]]}
-                      for g in goals]}
-    for g in goals:
-        write_png(folder / f"{g['id']}.png", g["image"])
-    atomic_write(folder / "masks.npz", lambda p: np.savez(open(p, "wb"), **{str(g["id"]): g["masks"] for g in goals}))
-    write_json(folder / "goals.json", meta)
-    return folder
+def true_action(b: Block) -> np.ndarray:
+    """The planner's action (shape id, x, y, z, yaw, r, g, b) that drops ``b`` exactly at its pose
+    (yaw read off its quaternion), (8,).
+
+    >>> true_action(Block("cube", [0.5, -0.2, -0.1], yaw_quat(0.3), [1, 0, 0])).round(2).tolist()
+    [0.0, 0.5, -0.2, -0.1, 0.3, 1.0, 0.0, 0.0]
+    """
+    w, x, y, z = b.quat
+    yaw = (2 * np.arctan2(z, w)) % np.pi  # a quarter-turn symmetric block: yaw mod pi is enough
+    return np.array([SHAPES.index(b.shape), *b.pos, 0.0 if b.shape == "horizontal_rectangle" else yaw, *b.rgb])
 
 
 def main(argv=None):
     generate(cli(DataConfig, DATA_PRESETS, argv, description=__doc__.split("\n")[0]))
-
-
-
-# ==============================================================================================
-# Not part of the paper: the toolbox every script shares (errors, the dataclass -> argparse cli,
-# seeding, progress lines, timers, atomic files, a PNG codec, image grids)
-# ==============================================================================================
-class UserError(Exception):
-    """Bad input from the user: printed as one line, no traceback (see ``main_guard``)."""
-
-
-def main_guard(main):
-    """Run ``main()``; a ``UserError`` becomes ``error: ...`` on stderr and exit status 2."""
-    try:
-        main()
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        print("interrupted: finished files are kept; run the same command again to resume", file=sys.stderr)
-        sys.exit(130)
-
-
-def field_docs(cls) -> dict[str, str]:
-    """The one-line docstring under each dataclass field, read from the source (a subclass's
-    fields, and those it inherits from its dataclass bases).
-
-    >>> field_docs(DataConfig)["n"]
-    'number of pairs'
-    """
-    docs = {}
-    for c in reversed([c for c in cls.__mro__ if dataclasses.is_dataclass(c)]):  # a subclass's docs win
-        try:
-            body = ast.parse(inspect.getsource(c)).body[0].body
-        except (OSError, TypeError):
-            continue
-        for a, b in zip(body, body[1:]):
-            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
-                docs[a.target.id] = str(b.value.value)
-    return docs
-
-
-def cli(cls, presets: dict[str, dict], argv=None, description: str = ""):
-    """Turn a config dataclass into argparse.  ``--NAME`` for each preset sets its values;
-    explicit flags win over presets, presets over the dataclass defaults.
-
-    >>> @dataclass
-    ... class C:
-    ...     n: int = 10
-    ...     "how many"
-    ...     fast: bool = False
-    ...     "go fast"
-    >>> cli(C, {"tiny": {"n": 2}}, ["--tiny"])
-    C(n=2, fast=False)
-    >>> cli(C, {"tiny": {"n": 2}}, ["--tiny", "--n", "3", "--fast"])
-    C(n=3, fast=True)
-    """
-    docs = {k: v.replace("%", "%%") for k, v in field_docs(cls).items()}  # argparse %-formats help strings
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for name, values in presets.items():
-        p.add_argument(f"--{name}", action="store_true", help=f"preset: {values}")
-    for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if f.type in (bool, "bool"):
-            p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=docs.get(f.name))
-        else:
-            kind = {"int": int, "float": float, "str": str}.get(str(f.type).replace("<class '", "").rstrip("'>"), str)
-            p.add_argument(flag, dest=f.name, type=kind, default=default, help=docs.get(f.name))
-    args = p.parse_args(argv)
-    chosen = [n for n in presets if getattr(args, n)]
-    if len(chosen) > 1:
-        raise UserError(f"choose one preset, not {' and '.join('--' + c for c in chosen)}")
-    if chosen:  # re-parse with the preset as defaults, so explicit flags still win
-        p.set_defaults(**presets[chosen[0]])
-        args = p.parse_args(argv)
-    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
-
-
-def seed_everything(seed: int) -> np.random.Generator:
-    """One seed for python, numpy and torch; returns the numpy Generator to pass around."""
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    try:
-        import torch
-        torch.manual_seed(seed)
-    except ImportError:
-        pass
-    return np.random.default_rng(seed)
-
-
-def fmt_time(s: float) -> str:
-    """
-    >>> fmt_time(75), fmt_time(3725)
-    ('1m15s', '1h02m')
-    """
-    s = int(s)
-    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
-
-
-class Progress:
-    """Prints one fixed-format line at most every ``every`` seconds: step, metrics, rate, ETA."""
-
-    def __init__(self, total: int, start: int = 0, unit: str = "it", every: float = 5.0, name: str = "step",
-                 budget_s: float = float("inf")):
-        self.total, self.start, self.unit, self.every, self.name = total, start, unit, every, name
-        self.budget_s = budget_s  # a wall-clock limit caps the ETA
-        self.t0 = self.last = time.time()
-
-    def rate(self, done: int) -> float:
-        return (done - self.start) / max(time.time() - self.t0, 1e-9)
-
-    def update(self, done: int, force: bool = False, **metrics) -> bool:
-        now = time.time()
-        if not force and now - self.last < self.every:
-            return False
-        self.last = now
-        r = self.rate(done)
-        eta = min((self.total - done) / r if r > 0 else float("inf"), self.budget_s - (now - self.t0))
-        ms = "  ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in metrics.items())
-        eta_s = fmt_time(eta) if eta != float("inf") else "?"
-        print(f"{self.name} {done:>7d}/{self.total}  {ms}  {r:7.1f} {self.unit}/s  eta {eta_s}", flush=True)
-        return True
-
-
-class Timers(dict):
-    """Seconds spent per named part, and how many samples went through it (plan.py's time shares)."""
-
-    def __init__(self):
-        super().__init__()
-        self.n, self.cpu = {}, {}  # samples, and the process's CPU seconds (a busy machine inflates only the wall clock)
-
-    @contextmanager
-    def __call__(self, name: str, n: int = 0):
-        t, c = time.perf_counter(), time.process_time()
-        yield
-        self[name] = self.get(name, 0.0) + time.perf_counter() - t
-        self.cpu[name] = self.cpu.get(name, 0.0) + time.process_time() - c
-        self.n[name] = self.n.get(name, 0) + n
-
-    def clear(self):
-        super().clear()
-        self.n.clear()
-        self.cpu.clear()
-
-    def share(self, cpu: bool = False) -> str:
-        """Each part's share of the time (wall-clock, or CPU with ``cpu``) and its ms per sample."""
-        secs = self.cpu if cpu else self
-        total = sum(secs.values()) or 1.0
-        return ", ".join(f"{k} {100 * v / total:.0f}%" + (f" ({1e3 * v / self.n[k]:.2f} ms/sample)" if self.n.get(k) else "")
-                         for k, v in sorted(secs.items(), key=lambda kv: -kv[1]))
-
-
-def atomic_write(path, write_fn, suffix: str = "") -> None:
-    """Call ``write_fn(tmp_path)`` then rename onto ``path``: readers never see half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{suffix}")
-    try:
-        write_fn(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def write_json(path, obj) -> None:
-    atomic_write(path, lambda p: Path(p).write_text(json.dumps(obj, indent=1, default=_json_default) + "\n"))
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    raise TypeError(type(o))
-
-
-def png_bytes(img: np.ndarray) -> bytes:
-    """Encode uint8 (H, W) or (H, W, 3|4) as PNG (zlib only, no extra packages)."""
-    img = np.ascontiguousarray(img, dtype=np.uint8)
-    if img.ndim == 2:
-        img = img[..., None]
-    h, w, c = img.shape
-    ctype = {1: 0, 3: 2, 4: 6}[c]
-    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
-    chunk = lambda tag, data: struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, ctype, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
-
-
-def write_png(path, img: np.ndarray) -> None:
-    atomic_write(path, lambda p: Path(p).write_bytes(png_bytes(img)))
-
-
-def read_png(path) -> np.ndarray:
-    """Decode an 8-bit, non-interlaced PNG to uint8 (H, W, C).
-
-    >>> img = (np.arange(48).reshape(4, 4, 3) * 5).astype(np.uint8)
-    >>> import tempfile; p = Path(tempfile.mkdtemp()) / "a.png"; write_png(p, img)
-    >>> bool((read_png(p) == img).all())
-    True
-    """
-    data = Path(path).read_bytes()
-    if data[:8] != b"\x89PNG\r\n\x1a\n":
-        raise UserError(f"{path} is not a PNG file")
-    pos, idat = 8, b""
-    while pos < len(data):
-        n, tag = struct.unpack(">I4s", data[pos:pos + 8])
-        body = data[pos + 8:pos + 8 + n]
-        if tag == b"IHDR":
-            w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", body)
-        elif tag == b"IDAT":
-            idat += body
-        pos += 12 + n
-    if depth != 8 or interlace or ctype not in (0, 2, 4, 6):
-        raise UserError(f"{path}: only 8-bit non-interlaced grey/RGB/RGBA PNGs are supported")
-    c = {0: 1, 2: 3, 4: 2, 6: 4}[ctype]
-    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 1 + w * c)
-    out = np.zeros((h, w * c), np.int32)
-    for y in range(h):  # undo the per-row filters of the PNG standard
-        f, line = raw[y, 0], raw[y, 1:].astype(np.int32)
-        up = out[y - 1] if y else np.zeros(w * c, np.int32)
-        if f == 0:
-            out[y] = line
-        elif f == 2:
-            out[y] = (line + up) & 255
-        else:
-            row = np.zeros(w * c, np.int32)
-            for x in range(w * c):
-                left = row[x - c] if x >= c else 0
-                ul = up[x - c] if x >= c else 0
-                if f == 1:
-                    pred = left
-                elif f == 3:
-                    pred = (left + up[x]) >> 1
-                else:  # Paeth
-                    p0 = left + up[x] - ul
-                    pa, pb, pc = abs(p0 - left), abs(p0 - up[x]), abs(p0 - ul)
-                    pred = left if pa <= pb and pa <= pc else (up[x] if pb <= pc else ul)
-                row[x] = (line[x] + pred) & 255
-            out[y] = row
-    return out.astype(np.uint8).reshape(h, w, c)
-
-
-def image_grid(rows: list[list[np.ndarray]], pad: int = 2) -> np.ndarray:
-    """Tile equal-sized uint8 (H, W, 3) images into one picture with white gutters."""
-    h, w = rows[0][0].shape[:2]
-    ncol = max(len(r) for r in rows)
-    out = np.full((len(rows) * (h + pad) + pad, ncol * (w + pad) + pad, 3), 255, np.uint8)
-    for i, r in enumerate(rows):
-        for j, im in enumerate(r):
-            im = im if im.ndim == 3 else np.repeat(im[..., None], 3, -1)
-            out[pad + i * (h + pad):pad + i * (h + pad) + h, pad + j * (w + pad):pad + j * (w + pad) + w] = im
-    return out
 
 
 if __name__ == "__main__":

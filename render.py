@@ -51,7 +51,7 @@ def composite(A: torch.Tensor, H: torch.Tensor, valid: torch.Tensor | None = Non
     if valid is not None:
         H = H.masked_fill(~valid[:, :, None, None, None], float("inf"))  # padded: weight 0
     w = torch.softmax(-H, dim=1)  # (B, N, 1, h, w): w_k = exp(-H_k) / sum_j exp(-H_j)
-    return (w * A).sum(1)  # (B, 3, h, w)
+    return (w * A).sum(1)  # (B, 3, h, w): I_hat(p) = sum_k w_k(p) A_k(p)
 
 
 class Renderer(nn.Module):
@@ -78,6 +78,7 @@ class Renderer(nn.Module):
         A = A_v.new_zeros(B, N, 3, 64, 64).index_put((valid,), A_v)  # (B, N, 3, 64, 64); padded: black ...
         H = A_v.new_full((B, N, 1, 64, 64), float("inf")).index_put((valid,), H_v)  # ... and H = +inf, invisible
         return composite(A, H), A, H
+
 
 if __name__ == "__main__":
     f = Renderer()
