@@ -3,130 +3,47 @@ Section 2.5, Algorithm 1), and score the builds as Table 1 does (Sec. 4.2).
 
     python plan.py --goals goals/pyramid --limit 3                  # ours, results/o2p2_medium.pt
 
-More: ``--method oracle-objects --goals goals --limit 3`` (every set, 3 goals each), ``--goals
-random:5`` (5 random stable structures, data.random_goal).  The file follows the paper: Algorithm 1
-first, then what it is run with (CEM for lines 4-5, line 6's renderer, f_percept and f_physics, the
-four methods), then the metric, then the runner that builds a folder of goals.  Table 1, the
-diagnosis and Figs. 6-9 run this planner from experiments/ (table1.py, diagnose.py, figures.py).
+The file follows the paper: Algorithm 1 first, then what it runs with (lines 4-5: the actions and
+CEM; lines 8-10: f_percept and f_physics; the four methods), then the metric, then the runner that
+builds a folder of goals.  Line 6's renderer is observe.py.  Table 1, the diagnosis and Figs. 6-9
+run this planner from experiments/ (table1.py, diagnose.py, figures.py).
 
 Methods (Sec. 4.2, Table 1): ``ours`` (learned physics), ``nophysics`` (O_bar = O),
 ``oracle-pixels`` (MuJoCo simulates each sampled action; cost = pixel L2 between the simulated
 outcome and the goal image) and ``oracle-objects`` (MuJoCo, and the cost of a sample is the pixel
 L2 between the simulated new block's segment and its nearest remaining goal segment).  All four run
 through the same ``algorithm1``: the oracles put the true simulator into line 6 (they observe the
-settled outcome) and make lines 8-9 the identity on pixels.  Table 1's black-box column (SAVP in
-the paper) is an object-agnostic stand-in that plans through the same ``algorithm1``: experiments/savp.py.
+settled outcome) and make lines 8-9 the identity on pixels.
 
-Metric (SPEC.md, OP3's public code): each goal block in turn is matched to the remaining built
-block with the smallest error = mean over xyz of the squared position difference + mean over rgb
-of the squared colour difference; a build succeeds when every matched pair has the same shape and
-the largest error is below 0.2.
-
-Speed: every run prints seconds per action and where they went; the measured numbers (paper CEM
-settings, oracles, a sample of line 6) are in the README (section 3) and results/NOTES.md.
+Metric (goals/README.md, OP3's public code): each goal block in turn is matched to the remaining
+built block with the smallest error = mean over xyz of the squared position difference + mean over
+rgb of the squared colour difference; a build succeeds when every matched pair has the same shape
+and the largest error is below 0.2.
 
 Letters in shape comments: M action samples, N goal objects, R goal objects still to build, n blocks
 placed so far, D object size.  An action is 8 numbers (shape id, x, y, z, yaw, r, g, b): (M, 8).
 """
 from __future__ import annotations
 
-import multiprocessing
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-os.environ.setdefault("LP_NUM_THREADS", "0")  # Mesa's software GL draws in the calling thread: no thread handoffs per frame
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-import data  # noqa: E402  (sets MUJOCO_GL before mujoco is imported)
-import mujoco  # noqa: E402
-import train  # noqa: E402
+import data  # (sets MUJOCO_GL before mujoco is imported)
+import train
 from data import HALF, SHAPES, Block, UserError, World, scene_world
+from observe import (A_RGB, A_SHAPE, A_X, A_XYZ, A_Y, A_YAW, A_Z, TIMERS, SegmentProcess,  # noqa: F401  (line 6)
+                     SegmentRenderer, action_block)
 from perceive import images, segments as to_segments  # the model's input forms
 
 METHODS = ("ours", "nophysics", "oracle-pixels", "oracle-objects")
 ORACLES = ("oracle-pixels", "oracle-objects")
 THRESHOLDS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)  # accuracy-vs-threshold curve
 RECT = SHAPES.index("horizontal_rectangle")
-A_SHAPE, A_X, A_Y, A_Z, A_YAW, A_RGB = 0, 1, 2, 3, 4, slice(5, 8)  # columns of an action
-A_XYZ = slice(A_X, A_Z + 1)
-TIMERS = data.Timers()  # where the seconds of a planned action go (printed by ``run``)
-
-
-@dataclass
-class PlanConfig:
-    """Build goal towers with Algorithm 1 + CEM and score them."""
-    checkpoint: str = "results/o2p2_medium.pt"
-    "trained O2P2 weights (train.load_model); the oracle methods do not need them"
-    goals: str = "goals/pyramid"
-    "a goal set (goals.json, <id>.png, masks.npz), a folder of sets, or random:K (K random structures, saved under OUT)"
-    method: str = "ours"
-    "ours | nophysics | oracle-pixels | oracle-objects"
-    limit: int = 0
-    "build at most this many goals per set (0 = all)"
-    first: int = 0
-    "skip the first this many goals of each set (the validation goals: --first 10 --limit 20)"
-    out: str = ""
-    "output folder (default runs/plan/METHOD): SET/ID.json, SET.png, summary.json"
-    iters: int = 3
-    "CEM iterations per action (paper 5)"
-    samples: int = 300
-    "M, action samples per CEM iteration (paper 1000)"
-    elite_frac: float = 0.1
-    "fraction of the samples the next iteration's distribution is fitted to (paper 0.1)"
-    oracle_iters: int = 3
-    "CEM iterations per action for the oracle methods"
-    oracle_samples: int = 100
-    "samples per CEM iteration for the oracle methods (each is a MuJoCo rollout)"
-    goal_source: str = "files"
-    "files: goal segments from the set's png and masks.npz; render: our render of the goal's json state"
-    search: str = "cem"
-    "lines 4-5: cem (the paper's one CEM) | per-goal (one CEM per goal object left, on its distance alone) | restarts (--restarts CEMs); all share one budget"
-    restarts: int = 2
-    "independent CEMs of --search restarts (each gets 1/restarts of the samples of every round)"
-    action_range: str = "train"
-    "the box actions are drawn from: train (the training data's held block, TRAIN_RANGE; default: it builds more, README section 3) | goals (where goal blocks lie, GOAL_RANGE)"
-    shape_floor: float = 0.02
-    "CEM: no shape's probability drops below this"
-    footprint: bool = True
-    "x bounds per shape: a block's footprint stays where a cube's can be in the box (rectangles |x| <= 1.35 in train); at the box edge a rectangle is cut by the image border and its segment passes for a cube's (README section 3)"
-    settle_steps: int = 1000
-    "physics steps after a release (1000 = 2 s, the original's horizon; stops early at rest)"
-    threshold: float = 0.2
-    "a build succeeds when every shape matches and the largest matched error is below this"
-    shadows: bool = False
-    "shadow maps in our renders of placed blocks (the training data has none; sampled blocks never need them)"
-    oracle_shadows: bool = False
-    "shadow maps in the oracles' renders and in goals made with --goal-source render (the pngs have them; far slower, see README)"
-    batch: int = 500
-    "samples per model call"
-    extra_terms: bool = False
-    "beyond Algorithm 1 for the block world: add Sec. 4.4's two pixel terms (the Sawyer's cost, pixel_terms) to d_m; ours and nophysics"
-    w_obs: float = 10.0
-    "--extra-terms: weight of L2(f_render(o_bar), s_goal) (mean squared [0, 1] pixel error, times the mean distance between goal objects)"
-    w_move: float = 10.0
-    "--extra-terms: weight of L2(f_render(o_m), f_render(o_bar)), how far f_physics moves the new block (same units)"
-    extra_frac: float = 0.25
-    "--extra-terms: the pixel terms are rendered for this best fraction (by d_m) of each batch; the rest get the batch's largest"
-    precision: str = "fp32"
-    "f_percept and f_physics while planning: fp32, or bf16 (autocast; f_percept about a third faster on CPUs with bf16 units, object vectors within ~0.2%, so costs and chosen actions can differ slightly)"
-    render_process: bool = False
-    "line 6 in a second process, chunk by chunk, while f_percept encodes the chunk before (same segments and values; it needs a second core)"
-    device: str = "cpu"
-    "cpu or cuda"
-    threads: int = 2
-    "torch CPU threads"
-    seed: int = 0
-    "goal j of a set is planned with numpy Generator([seed, j])"
-
-
-PRESETS = {
-    "tiny": dict(checkpoint="runs/tiny/ckpt.pt", iters=2, samples=100, oracle_iters=2, oracle_samples=30, limit=2),
-    "paper": dict(iters=5, samples=1000, elite_frac=0.1, oracle_iters=5, oracle_samples=1000),
-}
 
 
 # ==============================================================================================
@@ -157,8 +74,8 @@ PRESETS = {
 # Sec. 2.5: "we used CEM starting from a uniform distribution with five iterations, 1000 samples per
 # iteration, and used the top 10% of samples to fit the subsequent iteration's sampling distribution"
 # (--paper).  Here lines 4-5 are `search_actions` (--search cem, the paper's, by default; per-goal
-# and restarts share the same budget), and line 14 takes the best action of every sample drawn
-# (the paper does not say which round's samples line 14 sees; README, Differences from the paper).
+# shares the same budget), and line 14 takes the best action of every sample drawn (the paper does
+# not say which round's samples line 14 sees; README, Differences from the paper).
 def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, search, on_step=None, *,
                embed=None, extra_cost=None) -> list[dict]:
     """Algorithm 1 of the paper, line by line.  Every input is a function, so one loop serves all
@@ -180,11 +97,11 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
 
     embed           actions (M, 8) numpy -> o_m torch (M, 1, D): replaces lines 6-8's
                     f_percept(observe(a)) (``observe`` is then not called), e.g. an embedder of
-                    actions, o_m = f_embed(a_m) (Sec. 4.4), or lines 6 and 8 overlapped over two
-                    processes (``RenderProcess.encode``, the same values)
+                    actions, o_m = f_embed(a_m) (Sec. 4.4, sawyer_sim.py), or lines 6 and 8
+                    overlapped over two processes (``observe.SegmentProcess.encode``, the same values)
     extra_cost      (actions (M, 8), o_m (M, D), o_bar (M, D), goal_index (M,) numpy ints into the
                     original S_goal / O_goal rows) -> torch or numpy (M,): added to d_m before line
-                    14 (so CEM minimises the sum as well)
+                    14 (so CEM minimises the sum as well; the Sawyer's pixel terms, sawyer_sim.py)
 
     Returns one record per executed action: the action, its cost d (d_m*, plus extra_cost), the
     goal object removed, and all the samples scored for it with their costs.
@@ -213,7 +130,7 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
             return d_r
 
         cost_fn.R = len(remaining)  # a search may also score against goal object r < R alone: cost_fn(a, r)
-        search(cost_fn)  # 4-5 (13): sample and score M actions (search_actions: CEM, one per goal object, restarts)
+        search(cost_fn)  # 4-5 (13): sample and score M actions (search_actions: one CEM, or one per goal object)
         a_all, d_all, g_all = (np.concatenate([s[i] for s in scored]) for i in range(3))  # (M * iters, ...)
         m_star = int(np.argmin(d_all))  # 14: m* = argmin_m d_m
         k = int(g_all[m_star])  #     g_m*, as an index into the original O_goal
@@ -257,46 +174,30 @@ def nearest_goal(o_bar: torch.Tensor, O_left: torch.Tensor) -> tuple[torch.Tenso
 # ----------------------------------------------------------------------------------------------
 # Lines 4-5: actions and the cross-entropy method (Sec. 2.5)
 # ----------------------------------------------------------------------------------------------
-def action_block(a: np.ndarray) -> Block:
-    """An action (shape id, x, y, z, yaw, r, g, b) as the block it drops.
-
-    >>> b = action_block(np.array([1, 0.5, -0.2, 1.0, 0.0, 1, 0, 0])); b.shape, b.pos.tolist()
-    ('horizontal_rectangle', [0.5, -0.2, 1.0])
-    """
-    return Block(SHAPES[int(a[A_SHAPE])], a[A_X:A_Z + 1], data.yaw_quat(float(a[A_YAW])), np.clip(a[A_RGB], 0, 1))
-
-
-# The box of (x, y, z) a block is dropped from, as (low, high).  TRAIN_RANGE is where the training
-# data holds its block (x ~ U[-1.75, 1.75], y ~ U[-0.5, 0], z ~ U[0, 3]; z down to a block on the
-# floor).  GOAL_RANGE is where goal blocks lie, from the Table 1 sets and goals/sawyer, with a margin
-# of about 0.1: x -2.30..2.13 (spike), y -0.93..0.24 (spike, stacked; two fallen stacked blocks at
-# y 1.11 and 1.82 are left out), z up to 2.30; the release height keeps the training data's 3.0
-# (test_o2p2.py checks that every goal block but those two lies inside it).  The model never saw a
-# held block outside TRAIN_RANGE, so GOAL_RANGE asks it to generalise (README, Differences).
+# The box of (x, y, z) a block is dropped from, as (low, high): where the training data holds its
+# block (x ~ U[-1.75, 1.75], y ~ U[-0.5, 0], z ~ U[0, 3]; z down to a block on the floor).  The
+# model never saw a held block outside it.
 TRAIN_RANGE = ((-1.75, -0.5, -0.1), (1.75, 0.0, 3.0))
-GOAL_RANGE = ((-2.4, -1.05, -0.1), (2.4, 0.35, 3.0))
-RANGES = {"goals": GOAL_RANGE, "train": TRAIN_RANGE}
 
 
-def action_ranges(cfg: PlanConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of the continuous part (x, y, z, yaw, r, g, b), from --action-range.
+def action_ranges() -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the continuous part of an action (x, y, z, yaw, r, g, b): TRAIN_RANGE, yaw in
+    [0, pi], rgb in [0, 1].
 
-    >>> lo, hi = action_ranges(PlanConfig(action_range="train")); lo[:3].tolist(), hi[:3].tolist()
+    >>> lo, hi = action_ranges(); lo[:3].tolist(), hi[:3].tolist()
     ([-1.75, -0.5, -0.1], [1.75, 0.0, 3.0])
     """
-    if cfg.action_range not in RANGES:
-        raise UserError(f"unknown --action-range {cfg.action_range!r}: use one of {', '.join(RANGES)}")
-    (x0, y0, z0), (x1, y1, z1) = RANGES[cfg.action_range]
+    (x0, y0, z0), (x1, y1, z1) = TRAIN_RANGE
     return np.array([x0, y0, z0, 0.0, 0.0, 0.0, 0.0]), np.array([x1, y1, z1, np.pi, 1.0, 1.0, 1.0])
 
 
 def x_margins(cfg: PlanConfig) -> np.ndarray:
     """How far inside the box's x bounds each shape's centre must stay (--footprint): the part of
     its half length beyond a cube's, so that every shape's footprint stays inside the footprint a
-    cube can have in the box.  Beyond the paper: at the training box's edge, x = +-1.75, a
-    rectangle (half length 0.8) reaches x +-2.55, past the image border (about +-1.9 at the front
-    of a block at y = 0: the camera at y = 5 with fovy 45), and its visible segment is the size of a
-    cube's; no goal rectangle lies beyond |x| = 1.11 (README section 3).
+    cube can have in the box.  Beyond the paper: at the box's edge, x = +-1.75, a rectangle (half
+    length 0.8) reaches x +-2.55, past the image border (about +-1.9 at the front of a block at
+    y = 0: the camera at y = 5 with fovy 45), and its visible segment is the size of a cube's; no
+    goal rectangle lies beyond |x| = 1.11 (results/NOTES.md, the footprint).
 
     >>> x_margins(PlanConfig()).tolist(), x_margins(PlanConfig(footprint=False)).tolist()
     ([0.0, 0.4, 0.0], [0.0, 0.0, 0.0])
@@ -306,7 +207,7 @@ def x_margins(cfg: PlanConfig) -> np.ndarray:
 
 def action_dist(cfg: PlanConfig, k: int = 1) -> "ActionDist":
     """Line 5's uniform distribution over actions for a config: its box, shape floor and x margins."""
-    return ActionDist(*action_ranges(cfg), k=k, floor=cfg.shape_floor, x_margin=x_margins(cfg))
+    return ActionDist(*action_ranges(), k=k, floor=cfg.shape_floor, x_margin=x_margins(cfg))
 
 
 class BoxGaussian:
@@ -413,265 +314,53 @@ def cem(cost_fn, dist, rng: np.random.Generator, iters: int = 5, samples: int = 
     return dict(x=best_x, cost=best_c, dist=dist, history=history)
 
 
-SEARCHES = ("cem", "per-goal", "restarts")
+SEARCHES = ("cem", "per-goal")
 
 
 def search_actions(kind: str, cost_fn, R: int, dist, rng: np.random.Generator, iters: int = 5, samples: int = 1000,
-                   elite_frac: float = 0.1, restarts: int = 2) -> list[dict]:
-    """Lines 4-5 by one of SEARCHES, all on one budget of ``iters`` rounds of ``samples`` draws:
+                   elite_frac: float = 0.1) -> list[dict]:
+    """Lines 4-5 by one of SEARCHES, on one budget of ``iters`` rounds of ``samples`` draws:
 
     cem        one CEM on d_m (Sec. 2.5)
     per-goal   R CEMs (R goal objects left); CEM r minimises the distance to goal object r alone,
                ``cost_fn(x, r)``, and draws samples / R a round
-    restarts   ``restarts`` independent CEMs on d_m, each drawing samples / restarts a round
 
     ``cost_fn(x)`` -> d_m (M,); ``cost_fn(x, r)`` -> the distance to the r-th goal object left.  Every
     draw goes through ``cost_fn``, so line 14 still takes the best d_m of them all.  Returns the
     result of each CEM (``cem``'s dicts).
 
-    Two goal objects at 0.2 and 0.8 on a line; one CEM per goal object finds each:
+    Two goal objects at 0.2 and 0.8 on a line.  One CEM on the distance to the nearer settles on
+    one of them (its last round's draws all at 0.2); one CEM per goal object finds each, with half
+    the samples a round:
+
     >>> goals = np.array([0.2, 0.8])
     >>> cost = lambda x, r=None: np.abs(x - goals).min(1) if r is None else np.abs(x[:, 0] - goals[r])
-    >>> rs = search_actions("per-goal", cost, 2, BoxGaussian([0], [1]), np.random.default_rng(0), 4, 100)
-    >>> [round(float(r["x"][0]), 1) for r in rs]
-    [0.2, 0.8]
+    >>> box, rng = BoxGaussian([0], [1]), np.random.default_rng(1)
+    >>> last = search_actions("cem", cost, 2, box, rng, 4, 100)[0]["history"][-1]["x"]   # (100, 1)
+    >>> round(float(last.mean()), 1), round(float(last.std()), 1)
+    (0.2, 0.0)
+    >>> rs = search_actions("per-goal", cost, 2, box, rng, 4, 100)
+    >>> [round(float(r["x"][0]), 1) for r in rs], [len(h["x"]) for h in rs[0]["history"]]
+    ([0.2, 0.8], [50, 50, 50, 50])
     """
     if kind == "cem":
         return [cem(cost_fn, dist, rng, iters, samples, elite_frac)]
     if kind not in SEARCHES:
         raise UserError(f"unknown --search {kind!r}: use one of {', '.join(SEARCHES)}")
-    n = R if kind == "per-goal" else restarts
-    check_split(kind, samples, n)
-    split = [samples // n + (i < samples % n) for i in range(n)]  # the round's samples, shared out
-    if kind == "per-goal":
-        return [cem(lambda x, r=r: cost_fn(x, r), dist, rng, iters, m, elite_frac) for r, m in enumerate(split)]
-    return [cem(cost_fn, dist, rng, iters, m, elite_frac) for m in split]
+    check_split(kind, samples, R)
+    split = [samples // R + (i < samples % R) for i in range(R)]  # the round's samples, shared out
+    return [cem(lambda x, r=r: cost_fn(x, r), dist, rng, iters, m, elite_frac) for r, m in enumerate(split)]
 
 
 def check_split(kind: str, samples: int, n: int) -> None:
-    """A search that shares a round's samples over n CEMs needs at least 2 for each."""
+    """--search per-goal shares a round's samples over the n goal objects left: at least 2 for each."""
     if n < 1 or samples < 2 * n:
-        what = "goal objects left" if kind == "per-goal" else "restarts"
-        raise UserError(f"--search {kind} shares {samples} samples a round over {n} {what}, but each CEM needs "
-                        f"at least 2: raise the samples to {2 * max(n, 1)} or more, or use --search cem")
+        raise UserError(f"--search {kind} shares {samples} samples a round over {n} goal objects left, but each CEM "
+                        f"needs at least 2: raise the samples to {2 * max(n, 1)} or more, or use --search cem")
 
 
 # ----------------------------------------------------------------------------------------------
-# Line 6: observe sampled actions as segments
-# ----------------------------------------------------------------------------------------------
-class ActionRenderer:
-    """Algorithm 1, line 6, for a batch: each sampled block held alone at its pose, seen as a
-    segment (the image masked to the block), exactly as ``data.render_segment`` sees it, in one
-    public ``mujoco.Renderer`` draw instead of two.
-
-    The floor is hidden (geom group 2 switched off): without shadows a lone block's pixels do not
-    depend on the floor, and the sky is black, so the block's mask at 128 is rgb > 0 and needs no
-    segmentation render.  The block is pasted over one cached render of the empty scene, and only
-    the part of the 64-pixel image it reaches is downsampled.  The result equals
-    ``data.render_segment`` bit for bit (test_o2p2.py checks it); blocks darker than ``DARK`` (max
-    rgb), whose pixels could read 0, go through ``data.render_segment`` itself.
-
-    A batch (``__call__``, ``segments``) does the same arithmetic for all its samples at once: each
-    sample only moves its block's body (``mj_kinematics``, no reset) and renders into one buffer;
-    then every block whose 64-pixel rows and columns fit in a window of ``WIN`` is pasted over
-    the floor, downsampled and masked in that window, all windows in one numpy pass (the same
-    float32 operations as ``data.downsample2``, so still bit for bit).  Blocks that do not fit, and
-    dark ones, take ``segment``.  What a sample costs: results/NOTES.md (Planning speed)."""
-
-    DARK = 0.05
-    WIN = (12, 20, 32)  # the windows (64-pixel rows and columns) a batch downsamples a block in, smallest that fits
-    CHUNK = 200  # samples rendered into the buffer at a time (200 x 128 x 128 x 3 bytes)
-
-    def __init__(self):
-        self.world = World({s: 1 for s in SHAPES}, shadows=False)  # capacity 1 per shape, reused
-        self.ref = World({s: 1 for s in SHAPES}, shadows=False)  # data.render_segment, for dark blocks
-        w, m = self.world, self.world.model
-        w.reset([])
-        self.bg = w._render128(False).astype(np.float32)  # the empty scene at 128: floor + black sky
-        self.full = self.bg.copy()  # work buffer; every sample restores what it changed
-        m.geom_group[m.geom("floor").id] = 2
-        w.opt.geomgroup[2] = 0  # the floor is not drawn from now on (it still exists)
-        self.cam = mujoco.MjvCamera()  # the training camera, as World.render's camera="cam" makes it
-        self.cam.type, self.cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, m.camera("cam").id
-        self.buf = np.zeros((self.CHUNK, data.RENDER, data.RENDER, 3), np.uint8)  # the batch's renders
-
-    def segment(self, block: Block) -> tuple[np.ndarray, np.ndarray]:
-        """(segment uint8 (64, 64, 3), mask bool (64, 64)) of one block held at its pose."""
-        if block.rgb.max() < self.DARK:
-            return data.render_segment(self.ref, block)
-        self.world.reset([block])
-        rgb = self.world._render128(False)  # (128, 128, 3) the block alone over a black sky
-        m128 = (rgb[..., 0] | rgb[..., 1] | rgb[..., 2]) > 0  # (128, 128) its pixels (rgb.any(-1), 20x faster)
-        seg, mask = np.zeros((data.IMG, data.IMG, 3), np.uint8), np.zeros((data.IMG, data.IMG), bool)
-        rows, cols = np.flatnonzero(m128.any(1)), np.flatnonzero(m128.any(0))
-        if not len(rows):
-            return seg, mask  # out of view
-        a0, a1, b0, b1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1  # the block's pixels at 128
-        j0, j1 = max((a0 - 1) // 2, 0), min(a1 // 2, data.IMG - 1)  # the 64-pixel rows/cols it reaches
-        k0, k1 = max((b0 - 1) // 2, 0), min(b1 // 2, data.IMG - 1)
-        part, m = self.full[a0:a1, b0:b1], m128[a0:a1, b0:b1]
-        part[m] = rgb[a0:a1, b0:b1][m]  # the block over the floor, as data.render_segment sees it
-        img = np.clip(np.round(data.downsample2_window(self.full, j0, j1, k0, k1)), 0, 255).astype(np.uint8)
-        part[...] = self.bg[a0:a1, b0:b1]  # restore the work buffer
-        msk = data.downsample2_window(m128[..., None].astype(np.float32), j0, j1, k0, k1)[..., 0] > 0
-        seg[j0:j1 + 1, k0:k1 + 1] = img * msk[..., None]
-        mask[j0:j1 + 1, k0:k1 + 1] = msk
-        return seg, mask
-
-    def segments(self, blocks: list[Block]) -> tuple[np.ndarray, np.ndarray]:
-        """``segment`` for many blocks: (segments uint8 (M, 64, 64, 3), masks bool (M, 64, 64))."""
-        M = len(blocks)
-        seg, mask = np.zeros((M, data.IMG, data.IMG, 3), np.uint8), np.zeros((M, data.IMG, data.IMG), bool)
-        for c0 in range(0, M, self.CHUNK):
-            chunk = blocks[c0:c0 + self.CHUNK]
-            dark = [b.rgb.max() < self.DARK for b in chunk]
-            slow, fast = [k for k, x in enumerate(dark) if x], np.array([k for k, x in enumerate(dark) if not x], int)
-            rgb = self._render_many([chunk[k] for k in fast])  # (F, 128, 128, 3), +z up
-            rows = self.buf[:len(fast)].reshape(len(fast), data.RENDER, -1).any(2)[:, ::-1]  # (F, 128) rows that hold the block
-            cols = rgb.any(1).any(-1)  # (F, 128)
-            seen = rows.any(1)
-            a0, a1 = rows.argmax(1), data.RENDER - rows[:, ::-1].argmax(1)  # first and past-last row at 128
-            b0, b1 = cols.argmax(1), data.RENDER - cols[:, ::-1].argmax(1)
-            j0, j1 = np.maximum((a0 - 1) // 2, 0), np.minimum(a1 // 2, data.IMG - 1)  # 64-pixel rows it reaches
-            k0, k1 = np.maximum((b0 - 1) // 2, 0), np.minimum(b1 // 2, data.IMG - 1)
-            size = np.maximum(j1 - j0, k1 - k0) + 1
-            left = seen.copy()
-            for S in self.WIN:  # the smallest window each block fits
-                f = np.flatnonzero(left & (size <= S))
-                left[f] = False
-                if not len(f):
-                    continue
-                s0, t0 = np.minimum(j0[f], data.IMG - S), np.minimum(k0[f], data.IMG - S)  # window corners   (F',)
-                img, msk = self._window(rgb, f, s0, t0, S)  # (F', S, S, 3), (F', S, S)
-                for i, k in enumerate(fast[f]):
-                    seg[c0 + k, s0[i]:s0[i] + S, t0[i]:t0[i] + S] = img[i]
-                    mask[c0 + k, s0[i]:s0[i] + S, t0[i]:t0[i] + S] = msk[i]
-            slow += [int(k) for k in fast[left]]  # too big for the largest window
-            for k in slow:
-                seg[c0 + k], mask[c0 + k] = self.segment(chunk[k])
-        return seg, mask
-
-    def _render_many(self, blocks: list[Block]) -> np.ndarray:
-        """Each block alone at its pose over a black sky: uint8 (F, 128, 128, 3), rows as World._render128."""
-        w, m, d = self.world, self.world.model, self.world.data
-        w.reset([])  # every body parked (``segment`` may have left one in view)
-        r = w.renderer
-        for i, b in enumerate(blocks):
-            body = w.slots[b.shape][0]
-            qa = m.jnt_qposadr[m.body_jntadr[body]]
-            parked = d.qpos[qa:qa + 7].copy()
-            d.qpos[qa:qa + 3] = b.pos  # as World.set_block
-            d.qpos[qa + 3:qa + 7] = b.quat / np.linalg.norm(b.quat)
-            m.mat_rgba[m.geom_matid[m.body_geomadr[body]]] = [*b.rgb, 1.0]
-            mujoco.mj_kinematics(m, d)  # the poses are all a render reads
-            r.update_scene(d, camera=self.cam, scene_option=w.opt)
-            r.render(out=self.buf[i])
-            d.qpos[qa:qa + 7] = parked
-        return self.buf[:len(blocks), ::-1]  # the camera's up is world -z (World._render128)
-
-    def _window(self, rgb, f, s0, t0, S) -> tuple[np.ndarray, np.ndarray]:
-        """Blocks ``f`` of ``rgb`` over the floor, downsampled and masked in the windows of 64-pixel rows
-        s0..s0+S-1 and columns t0..t0+S-1: the 2S+2 rows and columns of the 128 image each needs (zero
-        beyond the image, as ``data.downsample2`` pads), then the [1 3 3 1] / 8 kernel, rows first.
-        rgb uint8 (F, 128, 128, 3); f, s0, t0 (F',) -> (segments uint8 (F', S, S, 3), masks bool (F', S, S))."""
-        n, L = data.RENDER, 2 * S + 2
-        crop = np.zeros((len(f), L, L, 3), np.uint8)
-        back = np.zeros((len(f), L, L, 3), np.float32)
-        for i, k in enumerate(f):  # rows 2 s0 - 1 .. 2 s0 + 2S of the 128 image, clipped to it
-            r0, c0 = 2 * s0[i] - 1, 2 * t0[i] - 1
-            ra, rb, ca, cb = max(r0, 0), min(r0 + L, n), max(c0, 0), min(c0 + L, n)
-            crop[i, ra - r0:rb - r0, ca - c0:cb - c0] = rgb[k, ra:rb, ca:cb]
-            back[i, ra - r0:rb - r0, ca - c0:cb - c0] = self.bg[ra:rb, ca:cb]
-        m = (crop[..., 0] | crop[..., 1] | crop[..., 2]) > 0  # (F', L, L) the block's pixels
-        full = np.where(m[..., None], crop.astype(np.float32), back)  # as segment's work buffer (0 beyond the image)
-        img = self._down(self._down(full, s0, 1), t0, 2)
-        msk = self._down(self._down(m.astype(np.float32), s0, 1), t0, 2) > 0
-        return np.clip(np.round(img), 0, 255).astype(np.uint8) * msk[..., None], msk
-
-    @staticmethod
-    def _down(p: np.ndarray, s0: np.ndarray, axis: int) -> np.ndarray:
-        """data._window_rows along ``axis`` for windows of 2S+2 inputs starting at 64-pixel s0 (F,)."""
-        p = np.moveaxis(p, axis, 1)  # (F, 2S+2, ...)
-        out = p[:, 0:-2:2] * 1 + p[:, 1:-1:2] * 3 + p[:, 2::2] * 3 + p[:, 3::2] * 1  # (F, S, ...)
-        j = s0[:, None] + np.arange(out.shape[1])  # (F, S) the 64-pixel index of each output
-        w = np.where((j == 0) | (j == data.IMG - 1), np.float32(7.0), np.float32(8.0)).astype(np.float32)
-        return np.moveaxis(out / w.reshape(w.shape + (1,) * (out.ndim - 2)), 1, axis)
-
-    def __call__(self, actions: np.ndarray) -> torch.Tensor:
-        """actions (M, 8) -> segments s_m as the model's input, float (M, 3, 64, 64)."""
-        with TIMERS("render", len(actions)):
-            seg, mask = self.segments([action_block(a) for a in actions])
-            return to_segments(seg, mask[:, None])[:, 0]
-
-    def close(self):
-        self.world.close()
-        self.ref.close()
-
-
-def _render_worker(conn) -> None:
-    """The second process of ``RenderProcess``: receives action chunks (k, 8), sends back
-    ``ActionRenderer.segments`` of each (uint8 (k, 64, 64, 3), bool (k, 64, 64)); None stops it."""
-    r = ActionRenderer()
-    conn.send("ready")
-    while (a := conn.recv()) is not None:
-        conn.send(r.segments([action_block(x) for x in a]))
-    r.close()
-
-
-class RenderProcess:
-    """Line 6 in a second process (``--render-process``), overlapped with line 8: while f_percept
-    encodes chunk c of the samples, the other process renders chunk c+1.  The segments are
-    ``ActionRenderer``'s, so every value is unchanged; only the wall clock falls (towards the larger
-    of line 6 and line 8 instead of their sum), and only where a second core is free.
-
-    ``__call__`` renders without overlap (for callers that want segments); ``encode(a, percept)``
-    is lines 6-8, f_percept(observe(a)), pipelined (``Episode`` passes it to ``algorithm1``)."""
-
-    CHUNK = 100  # samples per hand-over: small enough that the first chunk's wait is short
-
-    def __init__(self):
-        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: its own GL context, nothing forked
-        self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_render_worker, args=(child,), daemon=True)
-        self.proc.start()
-        if not self.conn.poll(120) or self.conn.recv() != "ready":  # its imports and GL context take ~2 s
-            raise UserError("the render process did not start; run without --render-process")
-
-    def _chunks(self, actions):
-        return [np.asarray(actions[i:i + self.CHUNK]) for i in range(0, len(actions), self.CHUNK)]
-
-    def _get(self) -> torch.Tensor:
-        seg, mask = self.conn.recv()
-        return to_segments(seg, mask[:, None])[:, 0]  # (k, 3, 64, 64)
-
-    def __call__(self, actions: np.ndarray) -> torch.Tensor:
-        with TIMERS("render", len(actions)):
-            out = []
-            for c in self._chunks(actions):
-                self.conn.send(c)
-                out.append(self._get())
-            return torch.cat(out)
-
-    def encode(self, actions: np.ndarray, percept) -> torch.Tensor:
-        """Lines 6 and 8 for the new block, overlapped: actions (M, 8) -> o_m (M, 1, D)."""
-        chunks, out = self._chunks(actions), []
-        self.conn.send(chunks[0])
-        for i in range(len(chunks)):
-            with TIMERS("render wait", len(chunks[i])):  # the time f_percept did not cover
-                s = self._get()
-            if i + 1 < len(chunks):
-                self.conn.send(chunks[i + 1])
-            out.append(percept(s[:, None]))  # (k, 1, D)
-        return torch.cat(out)
-
-    def close(self):
-        if self.proc.is_alive():
-            self.conn.send(None)
-            self.proc.join(timeout=10)
-
-
-# ----------------------------------------------------------------------------------------------
-# Lines 8-10: f_percept and f_physics as Algorithm 1 calls them
+# Lines 8-10: f_percept and f_physics as Algorithm 1 calls them (line 6 is observe.py)
 # ----------------------------------------------------------------------------------------------
 class Learned:
     """f_percept and f_physics in the form ``algorithm1`` calls them, batched in chunks."""
@@ -701,70 +390,6 @@ class Learned:
                               for i in range(0, len(O_m), self.batch)])
 
 
-def pixel_terms(f_render, O_goal: torch.Tensor, S_goal: torch.Tensor, w_obs: float = 10.0, w_move: float = 10.0,
-                frac: float = 0.25):
-    """Sec. 4.4's two pixel terms as ``algorithm1``'s ``extra_cost`` hook: "a pixelwise L2 distance
-    between the observed and rendered object segments and between the rendered object segments
-    before and after use of the physics module",
-
-        d_m += c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
-
-    with L2 the mean squared pixel error, s_goal the segment of the goal object nearest o_bar and c
-    the mean distance between the goal's object vectors (so the weights do not depend on the
-    model's scale).  The second term is large when f_physics moves the new block, e.g. when it
-    is predicted to fall.  f_render runs only for the best ``frac`` of each batch by d_m; the
-    rest get the batch's largest term.  The Sawyer (sawyer_sim.py) plans with it; plan.py's
-    ``--extra-terms`` adds it to the block world, beyond the paper's Algorithm 1.
-    f_render: O (B, 1, D) -> (I_hat, ...); O_goal (N, D); S_goal (N, 3, 64, 64).
-
-    A toy f_render that paints the first 3 numbers of o as a colour; w_move only, so the cost is
-    c times the squared colour change (c = sqrt(2), the distance between the two goal vectors):
-
-    >>> f = lambda O: (O[:, 0, :3, None, None].expand(-1, 3, 64, 64),)
-    >>> cost = pixel_terms(f, torch.eye(4)[:2], torch.zeros(2, 3, 64, 64), w_obs=0.0, w_move=3.0, frac=1.0)
-    >>> o_m, o_bar = torch.zeros(2, 4), torch.tensor([[0.0, 0, 0, 0], [1, 0, 0, 0]])
-    >>> [round(x, 3) for x in cost(None, o_m, o_bar, np.array([0, 0])).tolist()]   # 3 * sqrt(2) * 1/3
-    [0.0, 1.414]
-
-    The per-goal search scores each batch twice (against the nearest goal object, then against its
-    own): a second call with the same ``o_bar`` renders only what the first did not (``calls``
-    holds the size of each f_render batch; frac 0.5 renders the best one of the two samples):
-
-    >>> calls = []; g = lambda O: (calls.append(len(O)) or f(O)[0],)
-    >>> cost = pixel_terms(g, torch.eye(4)[:2], torch.zeros(2, 3, 64, 64), frac=0.5)
-    >>> _ = cost(None, o_m, o_bar, np.array([0, 0])); _ = cost(None, o_m, o_bar, np.array([1, 0])); calls
-    [2]
-    >>> _ = cost(None, o_m, o_bar.clone(), np.array([1, 0])); calls   # a new batch renders again
-    [2, 2]
-    """
-    c = float(torch.pdist(O_goal).mean()) if len(O_goal) > 1 else float(O_goal.norm(dim=1).mean())
-    cache = dict(o_bar=None, R={})  # sample index -> (f_render(o_bar), f_render(o_m)) for the last o_bar
-
-    def rendered(o_m, o_bar, best):  # (k,) -> R_bar, R_m (k, 3, 64, 64), reusing the last call's renders
-        if cache["o_bar"] is not o_bar:
-            cache.update(o_bar=o_bar, R={})
-        new = [i for i in best.tolist() if i not in cache["R"]]
-        if new:
-            R = f_render(torch.cat([o_bar[new], o_m[new]])[:, None])[0]  # f_render(o_bar), f_render(o_m)   (2k', 3, 64, 64)
-            cache["R"].update({i: (R[j], R[len(new) + j]) for j, i in enumerate(new)})
-        pairs = [cache["R"][i] for i in best.tolist()]
-        return torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
-
-    @torch.no_grad()
-    def extra_cost(a, o_m, o_bar, goal_index):
-        d = (o_bar - O_goal[goal_index]).norm(dim=1)  # line 12's d_m again, to choose whom to render   (M,)
-        k = max(1, int(np.ceil(frac * len(o_bar))))
-        best = torch.argsort(d)[:k]  # (k,)
-        R_bar, R_m = rendered(o_m, o_bar, best)  # (k, 3, 64, 64) each
-        term = c * (w_obs * ((R_bar - S_goal[goal_index[best.numpy()]]) ** 2).mean((1, 2, 3))
-                    + w_move * ((R_m - R_bar) ** 2).mean((1, 2, 3)))  # (k,)
-        out = torch.full((len(o_bar),), float(term.max()))
-        out[best] = term
-        return out
-
-    return extra_cost
-
-
 # ----------------------------------------------------------------------------------------------
 # The four methods: the functions algorithm1 is run with
 # ----------------------------------------------------------------------------------------------
@@ -773,15 +398,14 @@ class Episode:
     ``algorithm1`` needs for a method."""
 
     def __init__(self, method: str, goal: dict, cfg: PlanConfig, rng: np.random.Generator, learned: Learned | None,
-                 renderer: ActionRenderer | None):
+                 renderer: SegmentRenderer | SegmentProcess | None):
         self.method, self.goal, self.cfg, self.rng, self.learned, self.renderer = method, goal, cfg, rng, learned, renderer
         self.oracle = method in ORACLES
-        n = len(goal["blocks"])
-        self.world = scene_world(n, cfg.shadows)  # the real world: line 15 and line 3
+        self.world = scene_world(len(goal["blocks"]))  # the real world: line 15 and line 3
         self.placed: list[Block] = []
 
     def S_goal(self) -> torch.Tensor:
-        img, masks = goal_views(self.goal, self.cfg)
+        img, masks = goal_views(self.goal)
         if self.method == "oracle-pixels":  # N copies of the whole goal image: one is used up per step
             return images(img)[None].expand(len(masks), -1, -1, -1)  # (N, 3, 64, 64)
         return to_segments(img, masks)  # (N, 3, 64, 64)
@@ -807,7 +431,7 @@ class Episode:
         if not self.oracle:
             return self.renderer(actions)  # (M, 3, 64, 64)
         with TIMERS("simulate", len(actions)):
-            out, sim = [], oracle_world(self.placed, self.cfg.oracle_shadows)
+            out, sim = [], oracle_world(self.placed)
             for a in actions:  # MuJoCo: drop a_m onto the placed blocks, let it settle, look
                 sim.drop(self.placed, action_block(a), self.cfg.settle_steps)
                 img = sim.render()
@@ -822,23 +446,17 @@ class Episode:
 
     def search(self, cost_fn):
         iters, samples = (self.cfg.oracle_iters, self.cfg.oracle_samples) if self.oracle else (self.cfg.iters, self.cfg.samples)
-        return search_actions(self.cfg.search, cost_fn, getattr(cost_fn, "R", 1),
-                              action_dist(self.cfg), self.rng, iters, samples,
-                              self.cfg.elite_frac, self.cfg.restarts)
+        return search_actions(self.cfg.search, cost_fn, getattr(cost_fn, "R", 1), action_dist(self.cfg), self.rng,
+                              iters, samples, self.cfg.elite_frac)
 
     def run(self, on_step=None, **hooks) -> list[dict]:
-        if isinstance(self.renderer, RenderProcess) and not self.oracle:  # lines 6 and 8 overlapped, same values
+        if isinstance(self.renderer, SegmentProcess) and not self.oracle:  # lines 6 and 8 overlapped, same values
             hooks.setdefault("embed", lambda a: self.renderer.encode(a, self.percept))
-        S_goal = self.S_goal()
-        if self.cfg.extra_terms and not self.oracle:  # beyond Algorithm 1: Sec. 4.4's pixel terms in d_m
-            hooks.setdefault("extra_cost", pixel_terms(lambda O: self.learned.model.render(O, None),
-                                                       self.percept(S_goal[None])[0], S_goal, self.cfg.w_obs,
-                                                       self.cfg.w_move, self.cfg.extra_frac))
-        return algorithm1(S_goal, self.percept, self.physics_new, self.observe, self.segment_placed,
+        return algorithm1(self.S_goal(), self.percept, self.physics_new, self.observe, self.segment_placed,
                           self.execute, self.search, on_step, **hooks)
 
 
-def oracle_world(placed: list[Block], shadows: bool = False) -> World:
+def oracle_world(placed: list[Block]) -> World:
     """The oracles' simulator: room for the placed blocks and one more block of any shape, and no
     more, since every parked body still costs MuJoCo collision checks (results/NOTES.md: a drop
     onto 3 placed blocks, 21.7 CPU ms in scene_world(5)'s 16 bodies, 13.0 in this world's 7).
@@ -848,24 +466,24 @@ def oracle_world(placed: list[Block], shadows: bool = False) -> World:
     [1, 1, 2]
     """
     cap = tuple(sum(b.shape == s for b in placed) + 1 for s in SHAPES)
-    key = ("oracle", cap, shadows)
+    key = ("oracle", cap)
     if key not in data.WORLDS:
-        data.WORLDS[key] = World(dict(zip(SHAPES, cap)), shadows=shadows)
+        data.WORLDS[key] = World(dict(zip(SHAPES, cap)))
     return data.WORLDS[key]
 
 
-def goal_views(goal: dict, cfg: PlanConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The goal image (64, 64, 3) and its visible masks (N, 64, 64): the set's own files, or our
-    render of the goal's json state (``--goal-source render``)."""
-    if cfg.goal_source == "files" and goal.get("image") is not None and goal.get("masks") is not None:
+def goal_views(goal: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The goal image (64, 64, 3) and its visible masks (N, 64, 64): the set's own png and
+    masks.npz, or our render of the goal's json state for a goal that has none."""
+    if goal.get("image") is not None and goal.get("masks") is not None:
         return goal["image"], goal["masks"]
-    w = scene_world(len(goal["blocks"]), cfg.oracle_shadows)
+    w = scene_world(len(goal["blocks"]))
     w.reset(goal["blocks"])
     return w.render(), w.masks()
 
 
 # ----------------------------------------------------------------------------------------------
-# The metric (SPEC.md; OP3's public code)
+# The metric (goals/README.md; OP3's public code)
 # ----------------------------------------------------------------------------------------------
 def block_error(a: Block, b: Block) -> float:
     """Mean over xyz of the squared position difference + mean over rgb of the squared colour
@@ -903,13 +521,13 @@ def match_blocks(goal: list[Block], built: list[Block]) -> list[dict]:
 
 def score_build(goal: list[Block], built: list[Block], threshold: float = 0.2) -> dict:
     """Success of a build: every matched pair of the same shape and the largest error below
-    ``threshold``.
+    ``threshold``.  A block of the wrong shape fails the build even where it lies exactly:
 
     >>> g = [Block("cube", [0, 0, 0]), Block("cube", [1, 0, 0])]
     >>> r = score_build(g, [Block("cube", [1, 0, 0.3]), Block("cube", [0, 0, 0])]); r["success"], r["max_error"]
     (True, 0.03)
-    >>> score_build(g, [Block("cube", [1, 0, 0]), Block("tetrahedron", [0, 0, 0])])["success"]
-    False
+    >>> r = score_build(g, [Block("cube", [1, 0, 0]), Block("tetrahedron", [0, 0, 0])]); r["success"], r["max_error"]
+    (False, 0.0)
     """
     matches = match_blocks(goal, built)
     max_error = max((m["error"] for m in matches), default=0.0)
@@ -929,8 +547,63 @@ def accuracy_curve(results: list[dict], thresholds=THRESHOLDS) -> list[tuple[flo
 
 
 # ==============================================================================================
-# Plumbing: building every goal of a folder, and the command line
+# Plumbing: the config, building every goal of a folder, and the command line
 # ==============================================================================================
+@dataclass
+class PlanConfig:
+    """Build goal towers with Algorithm 1 + CEM and score them."""
+    checkpoint: str = "results/o2p2_medium.pt"
+    "trained O2P2 weights (train.load_model); the oracle methods do not need them"
+    goals: str = "goals/pyramid"
+    "a goal set (goals.json, <id>.png, masks.npz), a folder of sets, or random:K (K random structures, saved under OUT)"
+    method: str = "ours"
+    "ours | nophysics | oracle-pixels | oracle-objects"
+    limit: int = 0
+    "build at most this many goals per set (0 = all)"
+    first: int = 0
+    "skip the first this many goals of each set (the validation goals: --first 10 --limit 20)"
+    out: str = ""
+    "output folder (default runs/plan/METHOD): SET/ID.json, SET.png, summary.json"
+    iters: int = 3
+    "CEM iterations per action (paper 5)"
+    samples: int = 300
+    "M, action samples per CEM iteration (paper 1000)"
+    elite_frac: float = 0.1
+    "fraction of the samples the next iteration's distribution is fitted to (paper 0.1)"
+    oracle_iters: int = 3
+    "CEM iterations per action for the oracle methods"
+    oracle_samples: int = 100
+    "samples per CEM iteration for the oracle methods (each is a MuJoCo rollout)"
+    search: str = "cem"
+    "lines 4-5: cem (the paper's one CEM) | per-goal (one CEM per goal object left, on its distance alone; the same budget)"
+    shape_floor: float = 0.02
+    "CEM: no shape's probability drops below this"
+    footprint: bool = True
+    "x bounds per shape: a block's footprint stays where a cube's can be in the box (rectangles |x| <= 1.35); at the box edge a rectangle is cut by the image border and its segment passes for a cube's (results/NOTES.md)"
+    settle_steps: int = 1000
+    "physics steps after a release (1000 = 2 s, the original's horizon; stops early at rest)"
+    threshold: float = 0.2
+    "a build succeeds when every shape matches and the largest matched error is below this"
+    batch: int = 500
+    "samples per model call"
+    precision: str = "fp32"
+    "f_percept and f_physics while planning: fp32, or bf16 (autocast; f_percept about a third faster on CPUs with bf16 units, object vectors within ~0.2%, so costs and chosen actions can differ slightly)"
+    render_process: bool = False
+    "line 6 in a second process, chunk by chunk, while f_percept encodes the chunk before (same segments and values; it needs a second core)"
+    device: str = "cpu"
+    "cpu or cuda"
+    threads: int = 2
+    "torch CPU threads"
+    seed: int = 0
+    "goal j of a set is planned with numpy Generator([seed, j])"
+
+
+PRESETS = {
+    "tiny": dict(checkpoint="runs/tiny/ckpt.pt", iters=2, samples=100, oracle_iters=2, oracle_samples=30, limit=2),
+    "paper": dict(iters=5, samples=1000, elite_frac=0.1, oracle_iters=5, oracle_samples=1000),
+}
+
+
 def check_method(method: str) -> str:
     if method not in METHODS:
         raise UserError(f"unknown method {method!r}: use one of {', '.join(METHODS)}")
@@ -940,16 +613,12 @@ def check_method(method: str) -> str:
 def check_config(cfg: PlanConfig) -> None:
     """Bad settings as one clear message, before anything slow starts."""
     check_method(cfg.method)
-    if cfg.goal_source not in ("files", "render"):
-        raise UserError(f"--goal-source must be files or render, not {cfg.goal_source!r}")
     if cfg.goals.startswith("random:") and not cfg.goals[7:].isdigit():
         raise UserError(f"--goals random:K needs a number of goals K, got {cfg.goals!r}")
     if cfg.limit < 0:
         raise UserError(f"--limit must be 0 (all goals) or a positive number, got {cfg.limit}")
     if cfg.search not in SEARCHES:
         raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(SEARCHES)}")
-    if cfg.search == "restarts":
-        check_split("restarts", cfg.oracle_samples if cfg.method in ORACLES else cfg.samples, cfg.restarts)
     for name in ("iters", "oracle_iters"):
         if getattr(cfg, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")
@@ -960,15 +629,15 @@ def check_config(cfg: PlanConfig) -> None:
         raise UserError(f"--elite-frac must be in (0, 1], got {cfg.elite_frac}")
     if not 0 <= cfg.shape_floor < 1 / len(SHAPES):
         raise UserError(f"--shape-floor must be in [0, 1/3), got {cfg.shape_floor}")
-    if not 0 < cfg.extra_frac <= 1:
-        raise UserError(f"--extra-frac must be in (0, 1], got {cfg.extra_frac}")
+    if not cfg.threshold > 0:
+        raise UserError(f"--threshold must be positive (a build succeeds when its largest matched error is below it; "
+                        f"Table 1's is 0.2), got {cfg.threshold:g}")
     if cfg.precision not in ("fp32", "bf16"):
         raise UserError(f"--precision must be fp32 or bf16, not {cfg.precision!r}")
     if cfg.batch < 1 or cfg.settle_steps < 1:
         raise UserError("--batch and --settle-steps must be positive")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError("--device cuda asked for, but torch sees no CUDA GPU; use --device cpu")
-    action_ranges(cfg)
 
 
 def goal_folder(cfg: PlanConfig, out: Path) -> str:
@@ -994,7 +663,7 @@ def frame(img: np.ndarray, ok: bool) -> np.ndarray:
 def build_set(set_dir: Path, goals: list[dict], method: str, cfg: PlanConfig, learned, renderer, out: Path,
               prog=None, done=0, episode=None):
     """Build the goals of one set; writes out/SET/ID.json and out/SET.png.  Returns the results.
-    ``episode`` makes each build (default ``Episode``; experiments/savp.py passes its pixel planner)."""
+    ``episode`` makes each build (default ``Episode``; experiments/ may pass a planner of their own)."""
     episode = episode or Episode
     results, pics = [], []
     for j, goal in enumerate(goals):
@@ -1022,7 +691,7 @@ def build_set(set_dir: Path, goals: list[dict], method: str, cfg: PlanConfig, le
                                d=st["d"], goal_object=st["goal_object"]) for st in steps])
         data.write_json(out / set_dir.name / f"{goal['id']}.json", r)
         results.append(r)
-        pics.append(np.concatenate([goal_views(goal, cfg)[0], frame(built_img, s["success"])], 1))
+        pics.append(np.concatenate([goal_views(goal)[0], frame(built_img, s["success"])], 1))
     if pics:
         data.write_png(out / f"{set_dir.name}.png", data.image_grid([pics[i:i + 4] for i in range(0, len(pics), 4)]))
     return results, done
@@ -1039,7 +708,7 @@ def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary
     if method not in ORACLES:
         learned = Learned(train.load_model(cfg.checkpoint, cfg.device), method == "ours", cfg.device, cfg.batch,
                           cfg.precision)
-        renderer = RenderProcess() if cfg.render_process else ActionRenderer()
+        renderer = SegmentProcess() if cfg.render_process else SegmentRenderer()
     goals = {s: data.load_goals(s)[cfg.first: cfg.first + cfg.limit if cfg.limit else None] for s in sets}
     if cfg.search == "per-goal":  # the first step shares its samples over every goal object
         check_split("per-goal", cfg.oracle_samples if method in ORACLES else cfg.samples,
@@ -1073,25 +742,18 @@ def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary
     return summary
 
 
-MOVED = {"--table": "table1", "--figures": "figures", "--diagnose": "diagnose"}  # flags that became experiments/ scripts
-
-
 def parse(argv=None) -> PlanConfig:
     """The command line as a checked PlanConfig; ``--random-goals K`` is short for ``--goals random:K``.
 
-    >>> c = parse(["--random-goals", "3", "--paper"]); c.goals, c.iters
-    ('random:3', 5)
+    >>> c = parse(["--random-goals", "3", "--paper"]); c.goals, c.iters, c.samples
+    ('random:3', 5, 1000)
+    >>> c = parse(["--tiny", "--samples", "7"]); c.checkpoint, c.iters, c.samples   # a flag wins over its preset
+    ('runs/tiny/ckpt.pt', 2, 7)
     """
     argv, out = list(sys.argv[1:] if argv is None else argv), []
     while argv:
         a = argv.pop(0)
-        if a in MOVED:
-            raise UserError(f"{a} is now its own script: run `python -m experiments.{MOVED[a]}` with the same "
-                            f"other flags (experiments/{MOVED[a]}.py; the README lists the commands)")
-        elif a == "--random-goals" and argv:
-            out += ["--goals", f"random:{argv.pop(0)}"]
-        else:
-            out.append(a)
+        out += ["--goals", f"random:{argv.pop(0)}"] if a == "--random-goals" and argv else [a]
     cfg = data.cli(PlanConfig, PRESETS, out, description=__doc__.split("\n")[0])
     check_config(cfg)
     return cfg

@@ -3,109 +3,60 @@ Janner et al. ICLR 2019, Section 4.4 "Transfer to Robotic Arm" and appendix "Saw
 
     python -m experiments.sawyer_eval          # 25 goals, last line `sawyer built n/25`
 
-The file reads as Section 4.4: first the method (segmenting camera images, the embedder that
-replaces lines 6-8 of Algorithm 1, and the cost with its two pixel terms), then, under its own
-banner, the simulated arm that stands in for the robot.  The evaluation, its ablations and the
-pick-and-place check with true actions are experiments/sawyer_eval.py.
+The file reads as Section 4.4: first the method, then, under its own banner, the simulated arm
+that stands in for the robot.  The evaluation, its ablations, the segmentation's count probe and
+the pick-and-place check with true actions are experiments/sawyer_eval.py.
 
-Segmentation, as the paper's Sec. 4.4 (``segment``):
-1. colour filter: pixels whose HSV saturation and value exceed ``sat_min`` / ``val_min`` (the
-   blocks' colours have S, V >= 0.5; floor and arm are grey);
-2. connected components (4-neighbours whose chromaticity r, g, b / (r + g + b) differs by less
-   than ``chroma_tol``: shading changes brightness, not chromaticity), kept if >= ``min_pixels``.
-   They do not link across colour edges (``--edge-aware``, on): a pixel whose opposite
-   neighbours differ by more than ``edge_tol`` does not link, and joins its most similar
-   neighbouring component afterwards; touching components whose mean chromaticities differ by
-   less than ``merge_tol`` then link (the faces of one block).  Without this, the 1-2 blended
-   pixels of the 2x downsample chain two touching blocks into one segment in small steps.
-   Last, a component with no interior pixel (the blended rim left along a block's edge) joins
-   the component it borders most (``absorb_thin``, ``--absorb-thin``, on): "of sufficient size"
-   measured by thickness as well as by pixel count.
-   Beyond the paper, ``--layer-cut`` (off) also splits segments at the image rows where the
-   0.8-high block layers meet (``SawyerWorld.layer_rows``); never for the embedder's held blocks;
-   then each mask grows by one pixel (4-neighbours, ``grow``, ``--grow``, on; masks may then
-   overlap by that pixel).  Not in the paper's list: our training masks count every pixel that
-   a block covers any part of (``data.visible_masks``, > 0 after the 2x downsample), blended
-   rims included, which the colour filter drops, so a segment without it is one pixel smaller
-   all round than the masks the model learned from;
-3. every pixel of a segment replaced by the segment's mean colour (``--mean-fill``);
-4. each mask replaced by its nearest neighbour in pixel MSE (= Hamming distance for binary masks)
-   among the masks of our rendered training set (``MaskIndex``, ``--nn-masks``): masks of
-   ``data.generate`` pairs, indexed by their 16 x 16 block averages; the 64 nearest there are
-   then compared exactly.  Cached under data/sawyer_masks.
+The method, in the paper's three parts:
 
-The embedder (``Embedder``), o_m = f_embedder(a_m): a two-layer MLP (features of the action -> 512
--> D).  Its data: camera images of the gripper holding each of ``embed_blocks`` blocks (cubes and
-rectangles of random colours) at 100 positions each, the arm posed by inverse kinematics; the
-label is what f_percept says about the held block's segment (steps 1-4 above; the segments lying
-mostly on the block join first with ``--join-held``, off, since the fingers can cut it in two), the input is the
-action read from the gripper's true position.  Loss: mean squared error, Adam.
+1. Segmentation of a camera image (``segment``), the paper's four steps:
+   1. a colour filter: pixels whose HSV saturation and value exceed ``sat_min`` / ``val_min``
+      (the blocks' colours have S, V >= 0.5; floor and arm are grey);
+   2. connected components "of sufficient size" (``components``: 4-neighbours whose chromaticity
+      r, g, b / (r + g + b) differs by less than ``chroma_tol``, kept if >= ``min_pixels``).
+      Ours do not link across colour edges (``--edge-aware``), so the 1-2 blended pixels of the 2x
+      downsample do not chain two touching blocks into one; a component with no interior pixel
+      (the blended rim along a block's edge) joins the one it borders most (``--absorb-thin``);
+      last, each mask grows by one pixel (``--grow``; not in the paper's list): our training
+      masks (``data.visible_masks``) count the blended rim that the colour filter drops;
+   3. every pixel of a segment replaced by the segment's mean colour (``--mean-fill``);
+   4. each mask replaced by its nearest neighbour in pixel MSE among the masks of our rendered
+      training set (``MaskIndex``, ``--nn-masks``).
+2. The embedder, o_m = f_embedder(a_m) (``Embedder``), which replaces lines 6-8 of Algorithm 1: a
+   two-layer MLP (features of the action -> 512 -> D), fitted by mean squared error (Adam) to what
+   f_percept says about the segment of a block held by the gripper, at 100 poses for each of
+   ``embed_blocks`` blocks (``held_views``); the input is the action read off the gripper's pose.
+3. The cost of a sample (``pixel_terms``, as ``plan.algorithm1``'s ``extra_cost`` hook):
 
-Planning (``plan.algorithm1`` with the hooks ``embed`` and ``extra_cost``): the embedder replaces
-lines 6-8, and the cost of a sample is
+       d_m = ||o_goal - o_bar||_2 + c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
 
-    d_m = ||o_goal - o_bar||_2 + c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
+   with L2 the mean squared pixel error, s_goal the observed segment of the nearest goal object
+   and c the mean distance between the goal's object vectors: the paper's "pixelwise L2 distance
+   between the observed and rendered object segments and between the rendered object segments
+   before and after use of the physics module".
 
-with L2 the mean squared pixel error, c the mean distance between the goal's object vectors (so
-the weights do not depend on the model's scale), s_goal the observed segment of the nearest goal object
-(the paper: "a pixelwise L2 distance between the observed and rendered object segments and
-between the rendered object segments before and after use of the physics module"); the terms are
-``plan.pixel_terms``, which plan.py's ``--extra-terms`` also uses.
-f_render costs ~8 ms a sample here (paper-size model, one thread), so the two pixel terms are
-rendered only for the best ``extra_frac`` (25%) of each CEM batch by object distance; the others
-get the batch's largest pixel term (they are far from being elites anyway).
-The ablations are flags of SawyerConfig (so of experiments/sawyer_eval.py): ``--no-embedder``
-observes sampled actions as plan.py does (rendered in the training world); ``--no-extra-terms``,
-``--no-nn-masks``, ``--no-mean-fill`` and ``--no-edge-aware``.  ``--oracle-masks`` (not the
-paper, an upper bound) puts MuJoCo's true visible masks in place of steps 1-2.
+The ablations are SawyerConfig's switches (so flags of experiments/sawyer_eval.py):
+``--no-embedder`` observes sampled actions as plan.py does (rendered in the training world),
+``--no-extra-terms``, ``--no-nn-masks``, ``--no-mean-fill``, ``--no-edge-aware``,
+``--no-absorb-thin``, ``--no-grow``; ``--oracle-masks`` (not the paper, an upper bound) puts
+MuJoCo's true visible masks in place of segmentation steps 1-2.
 
 The robot.  We have no robot, so its closest honest stand-in is a 7-joint arm with a parallel
-gripper in MuJoCo, standing behind the block world of data.py (``SawyerWorld`` is a ``data.World``
-whose ``data.Scene`` adds the arm, the "real" look and the second camera), that really picks
-blocks from a supply area and places them, watched by a camera whose images differ from the
-training renders.
-
-The arm (``arm_xml``).  Primitive geoms with Sawyer's link proportions (its URDF: shoulder 0.317 m
-above the base and 0.081 m forward, upper arm 0.40 m, forearm 0.40 m, wrist-to-flange 0.17 m),
-scaled by ``SCALE`` = 5 so that it reaches the block world (whose blocks are 0.8 units wide).  Joints j0..j6 = base yaw,
-shoulder pitch, upper-arm roll, elbow pitch, forearm roll, wrist pitch, hand roll, as on Sawyer;
-position servos on every joint, gravity compensation on the links.  The gripper: two box fingers
-on slide joints, position servos with a force limit; the block is held by friction only (no weld).
-
-Control: end-effector pose control by damped least-squares differential inverse kinematics.  With
-e = (p* - p, rotation error as an axis-angle vector, weighted by ``W_ROT``) and J the 6 x 7 site
-Jacobian of the tool point,
-
-    dq = J^T (J J^T + lambda^2 I)^-1 e          (lambda = ``IK_DAMPING``)
-
-applied every control tick (10 ms) to the servos' targets, q_target = q + dq (clipped to the joint
-limits).  The tool point follows a straight line to each waypoint at ``SPEED`` units/s.
-
-Pick and place (``SawyerWorld.pick_and_place``): an action (shape, x, y, z, yaw, r, g, b) names the
-block to fetch by its shape and colour; that block waits in the supply area (x = 3.2, out of the
-camera's view; a fresh one appears there for every action, as if a person restocked it), the arm
-grasps it from above, lifts it, carries it over the structure, turns the hand to the action's yaw,
-lowers it to the action's (x, y, z) (or until it touches what is below) and opens.  Cubes and
-rectangles only: the pyramid has no pair of parallel faces for the fingers, so a goal or action
-with a "tetrahedron" is refused (``UserError``), as are positions outside ``WORKSPACE``.
-
-"Real" camera images (``SawyerWorld.camera``), unlike the training renders: shadow maps on;
-specular, shiny, less emissive materials (specular 0.5, shininess 0.5, emission 0.1 instead of
-0, 0, 0.25); a warmer key light from the side; Gaussian sensor noise (sigma 3/255); the arm and
-gripper in view; and a camera a little off the training camera: position (0.08, 5.1, 1.05)
-instead of (0, 5, 1) (0.14 away), pitched 1 degree down and turned 1 degree towards +x, fovy 46 instead of 45.
-
-Blocks here weigh a tenth of data.py's (``BLOCK_DENSITY``; relative masses, and so how blocks
-rest on each other, are the same) so that the fingers' friction can hold them.
+gripper in MuJoCo (``SawyerWorld``, a ``data.World`` whose ``data.Scene`` adds the arm, the "real"
+look and a second camera).  It really picks each action's block (cubes and rectangles only: a
+pyramid has no two parallel faces for the fingers) from a supply area out of view, holds it by
+friction, and places it, driven by damped least-squares inverse kinematics; its camera's images
+differ from the training renders (``Look``: shadows, shiny materials, sensor noise, the arm in
+view, a pose 0.14 off).
 
 Letters in shape comments: M action samples, N goal objects, D object size, A = 8 numbers per action
-(columns plan.A_SHAPE, plan.A_XYZ, plan.A_YAW, plan.A_RGB).
+(columns observe.A_SHAPE, A_XYZ, A_YAW, A_RGB).
 """
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -116,97 +67,35 @@ import mujoco  # after data: data sets MUJOCO_GL
 import plan  # Algorithm 1, CEM, the metric, the learned model's calls
 from data import SHAPES, Block, UserError, World
 from perceive import images
-from plan import A_RGB, A_SHAPE, A_XYZ, A_YAW  # the columns of an action (shape id, x, y, z, yaw, r, g, b)
+from observe import A_RGB, A_SHAPE, A_XYZ, A_YAW  # the columns of an action (shape id, x, y, z, yaw, r, g, b)
+from observe import SegmentRenderer  # line 6 in the training world (--no-embedder)
 
 WORKSPACE = dict(x=(-1.75, 1.75), y=(-0.5, 0.0), z=(-0.1, 2.5), yaw=(0.0, np.pi))  # where actions may put blocks
 PICKABLE = ("cube", "horizontal_rectangle")  # what the parallel gripper holds
-
-
-# ----------------------------------------------------------------------------------------------
-# Configuration
-# ----------------------------------------------------------------------------------------------
-@dataclass
-class SawyerConfig:
-    """The Sec. 4.4 method's settings (``Builder``); experiments/sawyer_eval.py adds the goals and outputs."""
-    checkpoint: str = "results/o2p2_medium.pt"
-    "trained O2P2 weights (train.load_model)"
-    embedder: bool = True
-    "the embedder replaces Algorithm 1 lines 6-8 (else: render each sample in the training world, as plan.py)"
-    extra_terms: bool = True
-    "add the pixel L2 terms (observed vs rendered segment, rendered before vs after physics) to the cost"
-    nn_masks: bool = True
-    "segmentation step 4: replace each mask by its nearest training mask"
-    mean_fill: bool = True
-    "segmentation step 3: fill each segment with its mean colour"
-    edge_aware: bool = True
-    "segmentation step 2: pixels on a colour edge do not link (off: neighbours link across the blended pixels between blocks)"
-    absorb_thin: bool = True
-    "segmentation step 2: a component with no interior pixel (a 1-2 pixel rim along a block's edge) joins the neighbour it borders most"
-    grow: bool = True
-    "segmentation step 2, last: each mask grows by one pixel, as the training masks count the blended rim (not in the paper's list)"
-    layer_cut: bool = False
-    "beyond the paper: also split segments at the image rows where the block layers (0.8 high) meet; never for the held-block views"
-    oracle_masks: bool = False
-    "not the paper, an upper bound: MuJoCo's true visible masks in place of segmentation steps 1-2 (steps 3-4 still run)"
-    w_obs: float = 10.0
-    "weight of L2(f_render(o_bar), s_goal) (mean squared pixel error of [0, 1] pixels, times the mean distance between goal objects)"
-    w_move: float = 10.0
-    "weight of L2(f_render(o_m), f_render(o_bar)) (same units)"
-    extra_frac: float = 0.25
-    "the pixel terms are rendered for this best fraction (by object distance) of each CEM batch; the rest get the batch's largest value"
-    search: str = "cem"
-    "lines 4-5: cem (the paper's), per-goal (one CEM per goal object left) or restarts, as plan.py's --search"
-    restarts: int = 2
-    "independent CEMs with --search restarts"
-    iters: int = 3
-    "CEM iterations per action (paper 5)"
-    samples: int = 200
-    "CEM samples per iteration (paper 1000)"
-    elite_frac: float = 0.1
-    "CEM elite fraction (paper 0.1)"
-    join_held: bool = False
-    "the embedder's targets: segments lying mostly on the held block join into one (fingers cut a held rectangle in two; built 10 against 11.5, so off)"
-    embed_blocks: int = 10
-    "blocks in the embedder's data (half cubes, half rectangles)"
-    embed_positions: int = 100
-    "poses per block (the paper: 100)"
-    embed_steps: int = 12000
-    "Adam steps (batch 128) of the embedder (about 25 s; 3,000 and 40,000 built fewer goals: README, Sec. 4)"
-    embed_seconds: float = 0.0
-    "wall-clock cap on the embedder's training (0 = none: with a cap the fit, and so the builds, depend on machine load)"
-    mask_pairs: int = 1200
-    "training pairs whose masks the nearest-neighbour step searches (generated once into data/sawyer_masks_N)"
-    threshold: float = 0.2
-    "a build succeeds when every shape matches and the largest matched error is below this"
-    threads: int = 1
-    "torch CPU threads"
-    seed: int = 0
-    "goal j is planned with numpy Generator([seed, j])"
-
-
-@dataclass
-class SegConfig:
-    """The segmentation's thresholds (steps 1-2 of the module docstring) and its switches (steps 2-4)."""
-    sat_min: float = 0.22
-    val_min: float = 0.25
-    chroma_tol: float = 0.08
-    min_pixels: int = 20
-    mean_fill: bool = True
-    nn_masks: bool = True
-    edge_aware: bool = True  # step 2: pixels on a colour edge do not link (False: every similar neighbour links)
-    edge_tol: float = 0.05  # a pixel is on a colour edge when its opposite neighbours' chromaticity differs by more
-    merge_tol: float = 0.04  # then touching components whose mean chromaticities differ by less link (edge_aware only)
-    absorb_thin: bool = True  # then components with no interior pixel (a 1-2 pixel rim) join the neighbour they border most
-    grow: bool = True  # then each mask grows by one pixel (4-neighbours), as data.visible_masks' rims
-    layer_rows: tuple = ()  # beyond the paper (--layer-cut): image rows where the block layers meet; () = no cut
 
 
 # ==============================================================================================
 # ALGO LOGIC: Section 4.4, the method
 # ==============================================================================================
 # ----------------------------------------------------------------------------------------------
-# Segmentation of camera images (Sec. 4.4): colour filter, components, mean colour, nearest mask
+# 1. Segmentation of camera images: colour filter, components, mean colour, nearest mask
 # ----------------------------------------------------------------------------------------------
+@dataclass
+class SegConfig:
+    """The segmentation's thresholds (steps 1-2) and switches (steps 2-4; ``Builder`` sets them from SawyerConfig)."""
+    sat_min: float = 0.22  # step 1: HSV saturation above this ...
+    val_min: float = 0.25  # ... and value above this
+    chroma_tol: float = 0.08  # step 2: neighbours whose chromaticity differs by less link
+    min_pixels: int = 20  # step 2: components "of sufficient size"
+    mean_fill: bool = True  # step 3
+    nn_masks: bool = True  # step 4
+    edge_aware: bool = True  # step 2: pixels on a colour edge do not link (False: every similar neighbour links)
+    edge_tol: float = 0.05  # a pixel is on a colour edge when its opposite neighbours' chromaticity differs by more
+    merge_tol: float = 0.04  # then touching components whose mean chromaticities differ by less link (edge_aware only)
+    absorb_thin: bool = True  # then components with no interior pixel (a 1-2 pixel rim) join the neighbour they border most
+    grow: bool = True  # then each mask grows by one pixel (4-neighbours), as data.visible_masks' rims
+
+
 def colour_filter(img: np.ndarray, sat_min: float = 0.22, val_min: float = 0.25) -> np.ndarray:
     """Pixels coloured like a block: HSV saturation (max - min) / max > sat_min and value
     max > val_min (the defaults are SegConfig's, what ``segment`` runs).  img uint8 (H, W, 3) -> bool (H, W).
@@ -361,33 +250,6 @@ def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.08, min_
     return np.stack([idx == k for k in order]) if order else np.zeros((0, H, W), bool)
 
 
-def layer_cut(masks: np.ndarray, rows, min_pixels: int = 20) -> np.ndarray:
-    """Beyond the paper (``--layer-cut``): split every mask at the image ``rows`` where the block
-    layers meet (blocks are 0.8 high, so blocks at rest on each other meet there), so that two
-    stacked blocks of one colour become two segments.  A piece smaller than ``min_pixels`` or
-    than 3 rows (a quarter of a layer: the rows are known to a pixel) stays with the nearest
-    larger piece of its mask.  bool (K, H, W) -> bool (K', H, W), largest first.
-
-    >>> m = np.zeros((1, 8, 4), bool); m[0, 1:7] = True
-    >>> layer_cut(m, [4.0], 4).sum((1, 2)).tolist(), layer_cut(m, [6.0], 4).sum((1, 2)).tolist()
-    ([12, 12], [24])
-    """
-    if not len(rows) or not len(masks):
-        return masks
-    H = masks.shape[1]
-    band = np.searchsorted(np.sort(np.asarray(rows, float)), np.arange(H) + 0.5)  # (H,) the layer of each image row
-    out = []
-    for m in masks:
-        size = np.bincount(band, weights=m.sum(1), minlength=len(rows) + 1)  # pixels of m in each layer
-        height = np.bincount(band, weights=m.any(1), minlength=len(rows) + 1)  # rows of m in each layer
-        present = np.flatnonzero(size)
-        big = present[(size[present] >= min_pixels) & (height[present] >= 3)]
-        big = big if len(big) else present[[size[present].argmax()]]
-        owner = big[np.abs(np.arange(len(size))[:, None] - big[None]).argmin(1)]  # each layer -> nearest big layer
-        out += [m & (owner[band] == b)[:, None] for b in big]
-    out = np.stack(out)
-    return out[np.argsort(-out.sum((1, 2)), kind="stable")]
-
 
 def grow(masks: np.ndarray) -> np.ndarray:
     """Each mask (K, H, W) grown by one pixel to its 4 neighbours (masks may then overlap): the
@@ -452,22 +314,21 @@ class MaskIndex:
 
 
 def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None,
-            true_masks: np.ndarray | None = None, pick=None) -> tuple[np.ndarray, np.ndarray]:
+            true_masks: np.ndarray | None = None, refine=None) -> tuple[np.ndarray, np.ndarray]:
     """A camera image -> its object segments as the model sees them: (segments uint8 (K, 64, 64, 3),
     masks bool (K, 64, 64)).  Steps 1-4 of the module docstring; ``seg.mean_fill`` and
     ``seg.nn_masks`` switch steps 3 and 4 (the ablations).  ``true_masks`` (N, 64, 64), the
     oracle (``--oracle-masks``, not the paper): MuJoCo's visible masks in place of steps 1-2.
-    ``pick``: masks (K, 64, 64) -> masks (K', 64, 64), applied right after step 2 (the
-    embedder's targets choose the held block's segment with it)."""
+    ``refine``: masks (K, 64, 64) -> masks (K', 64, 64), a hook right after step 2 (None here;
+    experiments/sawyer_eval.py's ``--layer-cut`` uses it)."""
     if true_masks is not None:
         masks = true_masks[np.argsort(-true_masks.sum((1, 2)), kind="stable")]  # largest first, as components
         masks = masks[masks.sum((1, 2)) >= seg.min_pixels]
     else:
         masks = components(img, colour_filter(img, seg.sat_min, seg.val_min), seg.chroma_tol, seg.min_pixels,
                            seg.edge_aware, seg.edge_tol, seg.merge_tol, seg.absorb_thin)
-        masks = layer_cut(masks, seg.layer_rows, seg.min_pixels)
-    if pick is not None:
-        masks = pick(masks)
+    if refine is not None:
+        masks = refine(masks)
     if not len(masks):
         return np.zeros((0, data.IMG, data.IMG, 3), np.uint8), masks
     colours = np.stack([img[m].mean(0) for m in masks])  # (K, 3) mean colour inside each raw segment
@@ -483,7 +344,7 @@ def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None,
 
 
 # ----------------------------------------------------------------------------------------------
-# The embedder, o_m = f_embedder(a_m)
+# 2. The embedder, o_m = f_embedder(a_m): Algorithm 1 lines 6-8 without rendering
 # ----------------------------------------------------------------------------------------------
 def features(a: np.ndarray) -> torch.Tensor:
     """Actions (M, 8) -> the embedder's input (M, 10): shape one-hot (cube, rectangle), x, y, z
@@ -556,32 +417,15 @@ def held_views(n_blocks: int = 16, positions: int = 100, seed: int = 0, cache: s
     return out
 
 
-def join_on(masks: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """The segments (K, H, W) that lie mostly (> half their pixels) on ``true`` (H, W), joined
-    into one (1, H, W); all of them unchanged if none does.  A rectangle cut in two by a finger:
-
-    >>> m = np.zeros((3, 1, 8), bool); m[0, 0, :3] = m[1, 0, 5:] = m[2, 0, 3:5] = True
-    >>> true = np.zeros((1, 8), bool); true[0, :3] = true[0, 5:] = True
-    >>> join_on(m[[0, 1]], true).astype(int).tolist(), len(join_on(m[[2]], true))
-    ([[[1, 1, 1, 0, 0, 1, 1, 1]]], 1)
-    """
-    inside = (masks & true).sum((1, 2)) > 0.5 * masks.sum((1, 2))  # (K,)
-    return masks[inside].any(0)[None] if inside.any() else masks
-
-
-def embedder_targets(views: dict, learned, seg: SegConfig, index, oracle: bool = False,
-                     join: bool = False) -> tuple[np.ndarray, torch.Tensor]:
+def embedder_targets(views: dict, learned, seg: SegConfig, index, oracle: bool = False) -> tuple[np.ndarray, torch.Tensor]:
     """What the perception module says about each held block: f_percept of the segment (steps
     1-4) that overlaps the block's true mask most.  Returns (actions (P', 8), o (P', D)) for the
     views where that segment covers the block with IoU > 0.3.  ``oracle``: the true mask in
-    place of steps 1-2 (``--oracle-masks``).  ``join`` (``--join-held``): the segments of step 2
-    that lie mostly (> half their pixels) on the block's true mask become one segment first; the
-    gripper's fingers cut a held rectangle in two in about a quarter of its views.  The true
-    mask only chooses pixels here, as it chooses the segment; planning never sees it."""
+    place of steps 1-2 (``--oracle-masks``).  The true mask only chooses the segment here;
+    planning never sees it."""
     keep, S = [], []
     for i, (img, true) in enumerate(zip(views["images"], views["masks"])):
-        pick = (lambda m, t=true: join_on(m, t)) if join and not oracle else None
-        segs, masks = segment(img, seg, index, true[None] if oracle else None, pick)
+        segs, masks = segment(img, seg, index, true[None] if oracle else None)
         if not len(masks):
             continue
         iou = (masks & true).sum((1, 2)) / np.maximum((masks | true).sum((1, 2)), 1)
@@ -592,11 +436,10 @@ def embedder_targets(views: dict, learned, seg: SegConfig, index, oracle: bool =
     return views["actions"][keep], o
 
 
-def train_embedder(actions: np.ndarray, o: torch.Tensor, seconds: float = 0.0, steps: int = 3000, seed: int = 0,
+def train_embedder(actions: np.ndarray, o: torch.Tensor, steps: int = 3000, seed: int = 0,
                    quiet: bool = False) -> tuple[Embedder, list[float]]:
-    """Fit f_embedder(a) to o by mean squared error with Adam (lr 1e-3, batch 128), for ``steps``
-    (or until ``seconds`` of wall clock, when > 0).  Returns the model and the loss every 100 steps
-    (first = before training)."""
+    """Fit f_embedder(a) to o by mean squared error with Adam (lr 1e-3, batch 128), for ``steps``.
+    Returns the model and the loss every 100 steps (first = before training)."""
     torch.manual_seed(seed)
     Y = o.float()
     f = Embedder(o.shape[1], mean=Y.mean(0), std=Y.std(0).clamp_min(1e-3 * float(Y.std())))
@@ -615,8 +458,6 @@ def train_embedder(actions: np.ndarray, o: torch.Tensor, seconds: float = 0.0, s
         if (step + 1) % 100 == 0:
             with torch.no_grad():
                 losses.append(float(((f(X) - Y) ** 2).mean()))
-            if seconds > 0 and time.time() - t0 > seconds:
-                break
     if not quiet:
         print(f"embedder: {len(X)} views, {step + 1} steps in {time.time() - t0:.0f}s, "
               f"mse {losses[0]:.4f} -> {losses[-1]:.4f} (mean |o|^2/D {float((Y ** 2).mean()):.4f})", flush=True)
@@ -624,8 +465,72 @@ def train_embedder(actions: np.ndarray, o: torch.Tensor, seconds: float = 0.0, s
 
 
 # ----------------------------------------------------------------------------------------------
-# Planning: Algorithm 1 with the embedder and the two extra objective terms
+# 3. Planning: Algorithm 1 with the embedder and the two pixel terms
 # ----------------------------------------------------------------------------------------------
+def pixel_terms(f_render, O_goal: torch.Tensor, S_goal: torch.Tensor, w_obs: float = 10.0, w_move: float = 10.0,
+                frac: float = 0.25):
+    """Sec. 4.4's two pixel terms as ``algorithm1``'s ``extra_cost`` hook: "a pixelwise L2 distance
+    between the observed and rendered object segments and between the rendered object segments
+    before and after use of the physics module",
+
+        d_m += c * (w_obs * L2(f_render(o_bar), s_goal) + w_move * L2(f_render(o_m), f_render(o_bar)))
+
+    with L2 the mean squared pixel error, s_goal the segment of the goal object nearest o_bar and c
+    the mean distance between the goal's object vectors (so the weights do not depend on the
+    model's scale).  The second term is large when f_physics moves the new block, e.g. when it
+    is predicted to fall.  f_render costs ~8 ms a sample here (paper-size model, one thread), so it
+    runs only for the best ``frac`` of each batch by d_m; the rest get the batch's largest term
+    (they are far from being elites anyway).
+    f_render: O (B, 1, D) -> (I_hat, ...); O_goal (N, D); S_goal (N, 3, 64, 64).
+
+    A toy f_render that paints the first 3 numbers of o as a colour; w_move only, so the cost is
+    c times the squared colour change (c = sqrt(2), the distance between the two goal vectors):
+
+    >>> f = lambda O: (O[:, 0, :3, None, None].expand(-1, 3, 64, 64),)
+    >>> cost = pixel_terms(f, torch.eye(4)[:2], torch.zeros(2, 3, 64, 64), w_obs=0.0, w_move=3.0, frac=1.0)
+    >>> o_m, o_bar = torch.zeros(2, 4), torch.tensor([[0.0, 0, 0, 0], [1, 0, 0, 0]])
+    >>> [round(x, 3) for x in cost(None, o_m, o_bar, np.array([0, 0])).tolist()]   # 3 * sqrt(2) * 1/3
+    [0.0, 1.414]
+
+    The per-goal search scores each batch twice (against the nearest goal object, then against its
+    own): a second call with the same ``o_bar`` renders only what the first did not (``calls``
+    holds the size of each f_render batch; frac 0.5 renders the best one of the two samples):
+
+    >>> calls = []; g = lambda O: (calls.append(len(O)) or f(O)[0],)
+    >>> cost = pixel_terms(g, torch.eye(4)[:2], torch.zeros(2, 3, 64, 64), frac=0.5)
+    >>> _ = cost(None, o_m, o_bar, np.array([0, 0])); _ = cost(None, o_m, o_bar, np.array([1, 0])); calls
+    [2]
+    >>> _ = cost(None, o_m, o_bar.clone(), np.array([1, 0])); calls   # a new batch renders again
+    [2, 2]
+    """
+    c = float(torch.pdist(O_goal).mean()) if len(O_goal) > 1 else float(O_goal.norm(dim=1).mean())
+    cache = dict(o_bar=None, R={})  # sample index -> (f_render(o_bar), f_render(o_m)) for the last o_bar
+
+    def rendered(o_m, o_bar, best):  # (k,) -> R_bar, R_m (k, 3, 64, 64), reusing the last call's renders
+        if cache["o_bar"] is not o_bar:
+            cache.update(o_bar=o_bar, R={})
+        new = [i for i in best.tolist() if i not in cache["R"]]
+        if new:
+            R = f_render(torch.cat([o_bar[new], o_m[new]])[:, None])[0]  # f_render(o_bar), f_render(o_m)   (2k', 3, 64, 64)
+            cache["R"].update({i: (R[j], R[len(new) + j]) for j, i in enumerate(new)})
+        pairs = [cache["R"][i] for i in best.tolist()]
+        return torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
+
+    @torch.no_grad()
+    def extra_cost(a, o_m, o_bar, goal_index):
+        d = (o_bar - O_goal[goal_index]).norm(dim=1)  # line 12's d_m again, to choose whom to render   (M,)
+        k = max(1, int(np.ceil(frac * len(o_bar))))
+        best = torch.argsort(d)[:k]  # (k,)
+        R_bar, R_m = rendered(o_m, o_bar, best)  # (k, 3, 64, 64) each
+        term = c * (w_obs * ((R_bar - S_goal[goal_index[best.numpy()]]) ** 2).mean((1, 2, 3))
+                    + w_move * ((R_m - R_bar) ** 2).mean((1, 2, 3)))  # (k,)
+        out = torch.full((len(o_bar),), float(term.max()))
+        out[best] = term
+        return out
+
+    return extra_cost
+
+
 class CubeRectDist:
     """CEM's distribution over actions, as plan.ActionDist, restricted to the shapes the arm can pick."""
 
@@ -647,6 +552,57 @@ def action_bounds() -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+@dataclass
+class SawyerConfig:
+    """The Sec. 4.4 method's settings (``Builder``); experiments/sawyer_eval.py adds the goals and outputs."""
+    checkpoint: str = "results/o2p2_medium.pt"
+    "trained O2P2 weights (train.load_model)"
+    embedder: bool = True
+    "the embedder replaces Algorithm 1 lines 6-8 (else: render each sample in the training world, as plan.py)"
+    extra_terms: bool = True
+    "add the pixel L2 terms (observed vs rendered segment, rendered before vs after physics) to the cost"
+    nn_masks: bool = True
+    "segmentation step 4: replace each mask by its nearest training mask"
+    mean_fill: bool = True
+    "segmentation step 3: fill each segment with its mean colour"
+    edge_aware: bool = True
+    "segmentation step 2: pixels on a colour edge do not link (off: neighbours link across the blended pixels between blocks)"
+    absorb_thin: bool = True
+    "segmentation step 2: a component with no interior pixel (a 1-2 pixel rim along a block's edge) joins the neighbour it borders most"
+    grow: bool = True
+    "segmentation step 2, last: each mask grows by one pixel, as the training masks count the blended rim (not in the paper's list)"
+    oracle_masks: bool = False
+    "not the paper, an upper bound: MuJoCo's true visible masks in place of segmentation steps 1-2 (steps 3-4 still run)"
+    w_obs: float = 10.0
+    "weight of L2(f_render(o_bar), s_goal) (mean squared pixel error of [0, 1] pixels, times the mean distance between goal objects)"
+    w_move: float = 10.0
+    "weight of L2(f_render(o_m), f_render(o_bar)) (same units)"
+    extra_frac: float = 0.25
+    "the pixel terms are rendered for this best fraction (by object distance) of each CEM batch; the rest get the batch's largest value"
+    search: str = "cem"
+    "lines 4-5: cem (the paper's) or per-goal (one CEM per goal object left), as plan.py's --search"
+    iters: int = 3
+    "CEM iterations per action (paper 5)"
+    samples: int = 200
+    "CEM samples per iteration (paper 1000)"
+    elite_frac: float = 0.1
+    "CEM elite fraction (paper 0.1)"
+    embed_blocks: int = 10
+    "blocks in the embedder's data (half cubes, half rectangles)"
+    embed_positions: int = 100
+    "poses per block (the paper: 100)"
+    embed_steps: int = 12000
+    "Adam steps (batch 128) of the embedder (about 25 s; 3,000 and 40,000 built fewer goals: results/NOTES.md)"
+    mask_pairs: int = 1200
+    "training pairs whose masks the nearest-neighbour step searches (generated once into data/sawyer_masks_N)"
+    threshold: float = 0.2
+    "a build succeeds when every shape matches and the largest matched error is below this"
+    threads: int = 1
+    "torch CPU threads"
+    seed: int = 0
+    "goal j is planned with numpy Generator([seed, j])"
+
+
 class Builder:
     """Everything one evaluation shares: the model, the arm's world, the mask index, the embedder."""
 
@@ -654,22 +610,18 @@ class Builder:
         import train  # the loader only; train.py does not import this file
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
-        model = train.load_model(cfg.checkpoint)
-        self.model = model
-        self.learned = plan.Learned(model, physics=True)
+        self.model = train.load_model(cfg.checkpoint)
+        self.learned = plan.Learned(self.model, physics=True)
         self.world = SawyerWorld(6)
-        self.seg_held = SegConfig(mean_fill=cfg.mean_fill, nn_masks=cfg.nn_masks, edge_aware=cfg.edge_aware,
-                                  absorb_thin=cfg.absorb_thin, grow=cfg.grow)  # held blocks hang at any height: no layer cut
-        self.seg = replace(self.seg_held, layer_rows=tuple(self.world.layer_rows()) if cfg.layer_cut else ())
+        self.seg = SegConfig(mean_fill=cfg.mean_fill, nn_masks=cfg.nn_masks, edge_aware=cfg.edge_aware,
+                             absorb_thin=cfg.absorb_thin, grow=cfg.grow)
         self.index = MaskIndex(f"data/sawyer_masks_{cfg.mask_pairs}", cfg.mask_pairs, quiet=quiet) if cfg.nn_masks else None
         self.embedder, self.embed_loss = None, []
         if cfg.embedder:
-            t = time.time()
             views = held_views(cfg.embed_blocks, cfg.embed_positions)
-            acts, o = embedder_targets(views, self.learned, self.seg_held, self.index, cfg.oracle_masks, cfg.join_held)
-            self.embedder, self.embed_loss = train_embedder(acts, o, cfg.embed_seconds, cfg.embed_steps, quiet=quiet)
-            self.embed_seconds = time.time() - t
-        self.renderer = None if cfg.embedder else plan.ActionRenderer()
+            acts, o = embedder_targets(views, self.learned, self.seg, self.index, cfg.oracle_masks)
+            self.embedder, self.embed_loss = train_embedder(acts, o, cfg.embed_steps, quiet=quiet)
+        self.renderer = None if cfg.embedder else SegmentRenderer()  # --no-embedder: line 6 as in plan.py
 
     def embed(self, a: np.ndarray) -> torch.Tensor:
         """Lines 6-8 by the embedder: actions (M, 8) -> o_m (M, 1, D), as algorithm1's ``embed``."""
@@ -697,15 +649,15 @@ class Builder:
         plan_s, t_exec = [0.0], [0.0]
         O_goal = self.learned.percept(S_goal[None])[0] if len(S_goal) else None
 
-        extra_cost = None  # Sec. 4.4's two pixel terms (plan.pixel_terms)
+        extra_cost = None  # Sec. 4.4's two pixel terms
         if cfg.extra_terms and O_goal is not None:
-            extra_cost = plan.pixel_terms(lambda O: self.model.render(O, None), O_goal, S_goal, cfg.w_obs, cfg.w_move,
-                                          cfg.extra_frac)
+            extra_cost = pixel_terms(lambda O: self.model.render(O, None), O_goal, S_goal, cfg.w_obs, cfg.w_move,
+                                     cfg.extra_frac)
 
         def search(cost_fn):
             t = time.perf_counter()
             r = plan.search_actions(cfg.search, cost_fn, cost_fn.R, CubeRectDist(plan.ActionDist(*action_bounds())), rng,
-                                    cfg.iters, cfg.samples, cfg.elite_frac, cfg.restarts)
+                                    cfg.iters, cfg.samples, cfg.elite_frac)
             plan_s[0] += time.perf_counter() - t
             return r
 
@@ -738,6 +690,20 @@ class Builder:
 # ==============================================================================================
 # The simulated arm: it stands in for the robot (Sawyer) of Sec. 4.4.  Not the method: the world
 # the method acts in, as data.World is for Sec. 4.1.
+#
+# The arm (``arm_xml``): primitive geoms with Sawyer's link proportions (its URDF: shoulder 0.317 m
+# above the base and 0.081 m forward, upper arm 0.40 m, forearm 0.40 m, wrist-to-flange 0.17 m)
+# x SCALE, so that it reaches the block world (blocks 0.8 wide).  Joints j0..j6 = base yaw,
+# shoulder pitch, upper-arm roll, elbow pitch, forearm roll, wrist pitch, hand roll, as on Sawyer;
+# position servos on every joint, gravity compensation on the links; two box fingers on slide
+# joints, servos with a force limit.  Control (``ik_step``): damped least squares every 10 ms tick,
+# the tool point along straight lines at SPEED.  Pick and place (``pick_and_place``): a fresh
+# block of the action's shape and colour waits in the supply area (x = 3.2, out of view, as if a
+# person restocked it); the arm grasps it from above, carries it over the structure, turns the
+# hand to the action's yaw, lowers it to the action's (x, y, z) (or until it touches what is
+# below) and opens.  Actions outside WORKSPACE, or with a pyramid, are refused (``UserError``).
+# Blocks weigh a tenth of data.py's (BLOCK_DENSITY; relative masses, and so how blocks rest on
+# each other, are the same) so that the fingers' friction holds them.
 # ==============================================================================================
 SCALE = 5.0  # the arm is Sawyer x 5
 BASE = np.array([0.4, -2.1, data.FLOOR_Z])  # the arm's base, behind the block world
@@ -816,7 +782,8 @@ def arm_actuators() -> str:
 
 @dataclass
 class Look:
-    """How the 'real' camera and scene look (the training world: see data.py)."""
+    """How the 'real' camera and scene look, against the training world's (data.py): camera at
+    (0, 5, 1), no pitch or yaw, fovy 45; specular, shininess, emission 0, 0, 0.25; no noise."""
     cam_pos: tuple = (0.08, 5.1, 1.05)
     pitch_deg: float = 1.0  # tilted down
     yaw_deg: float = 1.0  # turned towards +x (image right)
@@ -983,22 +950,6 @@ class SawyerWorld(World):
         seg = self.real.render()[::-1][..., 0]
         self.real.disable_segmentation_rendering()
         return data.visible_masks(seg, self.model.body_geomadr[self.active])  # World.masks' rule
-
-    def layer_rows(self, camera: str = "real", y: float = 0.15, layers: int = 3) -> list[float]:
-        """Beyond the paper (``--layer-cut``): the image rows (64 x 64, row 0 at the top, as
-        ``camera()``) where blocks resting in layers meet, z = FLOOR_Z + 0.8 k (k = 1..layers), seen
-        on the blocks' front faces at the workspace's middle depth (y = -0.25 + 0.4): pinhole
-        projection with the camera's pose and fovy."""
-        m, d = self.model, self.data
-        mujoco.mj_forward(m, d)  # the camera's pose (fixed in the world) is valid after a forward pass
-        c = m.camera(camera).id
-        pos, R = d.cam_xpos[c], d.cam_xmat[c].reshape(3, 3)  # R: the camera's axes (columns) in the world
-        f = data.IMG / 2 / np.tan(np.radians(m.cam_fovy[c]) / 2)  # focal length in pixels
-        rows = []
-        for k in range(1, layers + 1):
-            p = R.T @ (np.array([0.0, y, data.FLOOR_Z + 2 * data.HALF["cube"][2] * k]) - pos)  # camera frame, looks along -z
-            rows.append(float(data.IMG / 2 + f * p[1] / -p[2]))  # the image is flipped: the camera's up is world -z
-        return rows
 
     def close(self) -> None:
         super().close()

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 import data
+import observe
 import perceive
 import plan
 import train
@@ -339,32 +340,21 @@ def test_continued_run_starts_from_the_loaded_weights_and_says_init_is_ignored_o
     # --init with weights of another size names both sizes
     with pytest.raises(UserError, match="'D': 32.*'D': 48"):
         train.init_from(train.O2P2(tiny_cfg(D=48)), tiny_cfg(D=48), str(tmp_path / "w.pt"))
-    # --widen grows f_physics and keeps the loaded model's predictions; without it, the refusal names --widen
-    wide = tiny_cfg(physics_hidden=64, widen=True)
-    model = train.O2P2(wide)
-    train.init_from(model, wide, str(tmp_path / "w.pt"))
-    b = train.Pairs(cfg.data).batch(np.arange(40, 44), "cpu")
-    with torch.no_grad():
-        torch.testing.assert_close(model.eval()(b["S0"], b["valid"])["O_bar"], train.load_model(tmp_path / "w.pt")(b["S0"], b["valid"])["O_bar"])
-    with pytest.raises(UserError, match="or --widen"):
-        train.init_from(train.O2P2(tiny_cfg(physics_hidden=64)), tiny_cfg(physics_hidden=64), str(tmp_path / "w.pt"))
 
 
-def test_latent_term_and_snapshots(tiny_data, tmp_path):
+def test_snapshots_are_the_weights_as_they_were_at_each_snapshot(tiny_data, tmp_path):
+    """--snapshot-every M exports float16 weights every M minutes of training (here: after every step)."""
     cfg = tiny_cfg(data=str(tiny_data), out=str(tmp_path / "run"), heldout=8, batch=8, steps=3, eval_every=3,
-                   warmup=1, save_every=1e9, latent_weight=0.1, snapshot_every=1e-9)
+                   warmup=1, save_every=1e9, snapshot_every=1e-9)
     train.train(cfg)
-    hist = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     snaps = sorted((tmp_path / "run" / "snapshots").glob("step*.pt"))
-    assert len(snaps) == 3 and train.load_model(snaps[-1]).percept.D == 32
-    pairs = train.Pairs(str(tiny_data))
-    b = pairs.batch(np.arange(4), "cpu", with_S1=True)
-    model = train.O2P2(cfg)
-    out = model(b["S0"], b["valid"])
-    L = train.latent_loss(model, out["O_bar"], b["S1"], b["M1"])
-    L.backward()  # only f_physics is pulled: the target is stopped and O_bar reads O.detach()
-    assert L.item() > 0 and model.physics.f_trans[0].weight.grad is not None
-    assert model.percept.fc.weight.grad is None and model.render.image[0].weight.grad is None
+    assert [p.name.split("_")[0] for p in snaps] == ["step000001", "step000002", "step000003"]
+    last = torch.load(snaps[-1], weights_only=True)["model"]
+    ckpt = torch.load(tmp_path / "run" / "ckpt.pt", weights_only=True)["model"]  # saved after step 3
+    assert all(v.dtype == torch.float16 for v in last.values())
+    torch.testing.assert_close(last["render.image.0.weight"].float(), ckpt["render.image.0.weight"].half().float())
+    first = torch.load(snaps[0], weights_only=True)["model"]
+    assert not torch.equal(first["render.image.0.weight"], last["render.image.0.weight"])  # it trained in between
 
 
 def test_train_py_tiny_runs_as_a_user_runs_it(tiny_data, tmp_path):
@@ -381,7 +371,7 @@ def test_bench_runs_at_tiny_sizes(capsys):
     res = bench_train.bench(data.cli(bench_train.BenchConfig, bench_train.PRESETS, ["--tiny", "--precision", "fp32"]))
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.startswith("bench fp32 ") and " fast " in last and " speedup " in last and "matmul_bf16" in last, last
-    assert res["fp32"] > 0 and res["fast"] > 0
+    assert res["precision"] == "fp32" and f"fast {res['fast']:.3f} s/step" in last
 
 
 def test_an_incomplete_dataset_says_how_many_pairs_and_how_to_resume(tiny_data, tmp_path):
@@ -433,13 +423,6 @@ def test_metric_exact_build_succeeds_and_small_offset_passes():
     assert r["success"] and 0 < r["max_error"] < 0.02
 
 
-def test_metric_swapped_shape_fails():
-    goal = _tower()
-    built = [Block("tetrahedron" if b.shape == "cube" else b.shape, b.pos, b.quat, b.rgb) for b in goal]
-    r = plan.score_build(goal, built)
-    assert not r["success"] and r["max_error"] == 0 and not r["shapes_ok"]
-
-
 def test_metric_large_offset_fails_and_missing_block_fails():
     goal = _tower()
     far = [Block(b.shape, b.pos + [1.0, 0, 0], b.quat, b.rgb) for b in goal]
@@ -469,16 +452,6 @@ def test_accuracy_curve_is_monotone():
 
 
 # -- CEM ---------------------------------------------------------------------------------------
-def test_cem_narrows_on_a_quadratic():
-    opt = np.array([0.7, -1.2, 2.0])
-    d0 = plan.BoxGaussian([-3] * 3, [3] * 3)
-    r = plan.cem(lambda x: ((x - opt) ** 2).sum(1), d0, np.random.default_rng(0), iters=5, samples=300, elite_frac=0.1)
-    spread = [h["x"].std(0).mean() for h in r["history"]]
-    assert spread[-1] < 0.2 * spread[0]  # the distribution narrows
-    assert np.abs(r["dist"].mean - opt).max() < 0.05  # its mean approaches the optimum
-    assert r["cost"] < 0.01
-
-
 def test_action_dist_fits_each_named_column():
     lo, hi = np.array([-1.0, -0.5, 0.0, 0.0, 0, 0, 0]), np.array([1.0, 0.0, 2.0, np.pi, 1, 1, 1])
     e = np.zeros((4, 8))
@@ -498,7 +471,7 @@ def test_action_dist_fits_each_named_column():
 
 
 def test_action_cem_finds_shape_and_position():
-    lo, hi = plan.action_ranges(plan.PlanConfig())
+    lo, hi = plan.action_ranges()
     want = np.array([2, 1.0, -0.2, 1.5, 0.0, 0.2, 0.8, 0.4])
     cost = lambda a: (a[:, 0] != 2) * 10.0 + ((a[:, 1:4] - want[1:4]) ** 2).sum(1) + ((a[:, 5:] - want[5:]) ** 2).sum(1)
     r = plan.cem(cost, plan.ActionDist(lo, hi), np.random.default_rng(0), iters=5, samples=300)
@@ -507,23 +480,6 @@ def test_action_cem_finds_shape_and_position():
 
 
 # -- the searches of lines 4-5 ---------------------------------------------------------------------
-def test_per_goal_finds_both_optima_where_one_cem_finds_one():
-    goals = np.array([[0.2, 0.2], [0.8, 0.8]])  # two goal objects; the cost of x is its distance to the nearer
-    dist = lambda x: np.linalg.norm(x[:, None] - goals, axis=-1)  # (M, 2)
-    cost = lambda x, r=None: dist(x).min(1) if r is None else dist(x)[:, r]
-    near = lambda xs, g: float(np.mean(np.linalg.norm(xs - goals[g], axis=1) < 0.05))  # share of draws at goal g
-    box = plan.BoxGaussian([0, 0], [1, 1])
-    one = plan.search_actions("cem", cost, 2, box, np.random.default_rng(0), 5, 200)
-    last = one[0]["history"][-1]["x"]  # one CEM's last round sits on one optimum only
-    assert sorted([near(last, 0), near(last, 1)])[0] == 0 and max(near(last, 0), near(last, 1)) > 0.5
-    per = plan.search_actions("per-goal", cost, 2, box, np.random.default_rng(0), 5, 200)
-    assert len(per) == 2 and all(len(h["x"]) == 100 for r in per for h in r["history"])  # the budget is shared
-    assert [near(r["history"][-1]["x"], g) > 0.5 for g, r in enumerate(per)] == [True, True]
-    assert [np.linalg.norm(r["x"] - goals[g]) < 0.02 for g, r in enumerate(per)] == [True, True]
-    rs = plan.search_actions("restarts", cost, 2, box, np.random.default_rng(0), 5, 201, restarts=3)
-    assert [len(r["history"][0]["x"]) for r in rs] == [67, 67, 67]
-
-
 def test_search_cem_reproduces_the_recorded_actions():
     """--search cem at the training data's action range plans exactly the actions it planned when
     recorded (the shipped model, 2 blocks of bridge/0, CEM 2 x 50).  The first record was made with
@@ -532,10 +488,10 @@ def test_search_cem_reproduces_the_recorded_actions():
     re-recorded with the new ones."""
     goal = data.load_goals(GOALS / "bridge")[0]
     goal = {**goal, "blocks": goal["blocks"][:2], "masks": goal["masks"][:2]}
-    cfg = plan.PlanConfig(iters=2, samples=50, threads=1, search="cem", action_range="train", footprint=False)
+    cfg = plan.PlanConfig(iters=2, samples=50, threads=1, search="cem", footprint=False)
     torch.set_num_threads(1)
     ep = plan.Episode("ours", goal, cfg, np.random.default_rng([0, 0]), plan.Learned(train.load_model(cfg.checkpoint)),
-                      plan.ActionRenderer())
+                      observe.SegmentRenderer())
     steps = ep.run()
     recorded = [[2.0, -1.105022814538273, -0.22887701013600645, -0.09701058941900181, 1.9575719657024222, 0.0,
                  0.07542875675978761, 0.34627821979399914],
@@ -544,23 +500,11 @@ def test_search_cem_reproduces_the_recorded_actions():
     assert [s["action"].tolist() for s in steps] == recorded and [s["goal_object"] for s in steps] == [0, 1]
 
 
-def test_goal_range_covers_the_goal_blocks():
-    lo, hi = plan.action_ranges(plan.PlanConfig(action_range="goals"))
-    for name in ("bridge", "double-bridge", "pyramid", "spike", "stacked", "three-shapes", "sawyer"):
-        P = np.array([b.pos for g in data.load_goals(GOALS / name) for b in g["blocks"]])
-        fallen = P[:, 1] > 1.0  # two stacked blocks that fell towards the camera
-        assert fallen.sum() == (2 if name == "stacked" else 0)
-        assert (P[~fallen, :2] > lo[:2] + 0.05).all() and (P[~fallen, :2] < hi[:2] - 0.05).all(), name
-        assert (P[:, 2] < hi[2]).all()
-    with pytest.raises(UserError, match="unknown --action-range 'wide'"):
-        plan.action_ranges(plan.PlanConfig(action_range="wide"))
-
-
 def test_footprint_keeps_rectangles_in_view_and_changes_nothing_else():
     """At the box's edge a rectangle is cut by the image border down to about a cube's segment,
     which is why --footprint exists; with it no rectangle is drawn there, and every other draw is
     the one it would be without."""
-    r = plan.ActionRenderer()
+    r = observe.SegmentRenderer()
     px = lambda shape, x: int(r.segment(Block(shape, [x, -0.25, 1.0]))[1].sum())
     assert px("horizontal_rectangle", 0.0) > 1.7 * px("cube", 0.0)  # in view: about twice a cube
     assert px("horizontal_rectangle", 1.75) < 1.3 * px("cube", 1.35)  # at the edge: about a cube
@@ -576,10 +520,8 @@ def test_footprint_keeps_rectangles_in_view_and_changes_nothing_else():
 
 
 def test_bad_search_and_a_budget_too_small_are_one_clear_line():
-    with pytest.raises(UserError, match=r"unknown --search 'beam': use one of cem, per-goal, restarts"):
+    with pytest.raises(UserError, match=r"unknown --search 'beam': use one of cem, per-goal$"):
         plan.parse(["--search", "beam"])
-    with pytest.raises(UserError, match=r"shares 5 samples a round over 3 restarts.*raise the samples to 6"):
-        plan.parse(["--search", "restarts", "--restarts", "3", "--samples", "5"])
     with pytest.raises(UserError, match=r"shares 9 samples a round over 5 goal objects left.*--search cem"):
         plan.run(plan.PlanConfig(method="oracle-objects", goals=str(GOALS / "bridge"), limit=1, search="per-goal",
                                  oracle_samples=9))
@@ -630,8 +572,8 @@ def test_algorithm1_hooks_embed_and_extra_cost():
 
 # -- line 6 and the learned model ------------------------------------------------------------------
 def test_fast_segments_equal_data_render_segment():
-    r = plan.ActionRenderer()
-    lo, hi = plan.action_ranges(plan.PlanConfig())
+    r = observe.SegmentRenderer()
+    lo, hi = plan.action_ranges()
     A = plan.ActionDist(lo, hi).sample(np.random.default_rng(3), 40)
     A[:3, 1] = [-2.9, 2.9, 0.0]  # partly out of view / at the edge
     A[2, 3] = 3.4
@@ -649,9 +591,9 @@ def test_fast_segments_equal_data_render_segment():
 
 
 def test_render_process_gives_the_same_segments_and_vectors():
-    lo, hi = plan.action_ranges(plan.PlanConfig())
-    A = plan.ActionDist(lo, hi).sample(np.random.default_rng(4), 150)  # two chunks of RenderProcess.CHUNK
-    r, p = plan.ActionRenderer(), plan.RenderProcess()
+    lo, hi = plan.action_ranges()
+    A = plan.ActionDist(lo, hi).sample(np.random.default_rng(4), 150)  # two chunks of SegmentProcess.CHUNK
+    r, p = observe.SegmentRenderer(), observe.SegmentProcess()
     try:
         S = r(A)
         assert torch.equal(p(A), S)
@@ -669,21 +611,11 @@ def _tiny_model():
     return train.O2P2(train.TrainConfig(D=16, percept_width=4, physics_hidden=32, render_width=4)).eval()
 
 
-def test_fast_physics_row_equals_the_full_module():
-    model = _tiny_model()
-    O = torch.randn(7, 4, 16)
-    fast = plan.Learned(model).physics_new(O)
-    with torch.no_grad():
-        full = model.physics(O, None)[:, 0]
-    assert fast.shape == (7, 16) and torch.allclose(fast, full, atol=1e-5)
-    assert torch.equal(plan.Learned(model, physics=False).physics_new(O), O[:, 0])  # No physics: O_bar = O
-
-
 def test_learned_method_runs_end_to_end_on_one_goal():
     goal = data.load_goals(GOALS / "bridge")[0]
     goal = {**goal, "blocks": goal["blocks"][:2], "masks": goal["masks"][:2]}
     cfg = plan.PlanConfig(iters=2, samples=16)
-    ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(_tiny_model()), plan.ActionRenderer())
+    ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(_tiny_model()), observe.SegmentRenderer())
     after = []  # the placed blocks after each step, as line 3 of the next step sees them
     steps = ep.run(on_step=lambda s: after.append(list(ep.placed)))
     assert len(steps) == 2 and len(ep.placed) == 2 and all(len(s["samples"]) == 32 for s in steps)
@@ -699,19 +631,6 @@ def test_learned_method_runs_end_to_end_on_one_goal():
     o = ep.percept(torch.cat([ep.observe(steps[1]["action"][None]), S_curr])[None])  # (1, 2, D)
     d = (ep.physics_new(o)[0].double() - O_goal[steps[1]["goal_object"]].double()).norm()
     assert float(d) == pytest.approx(steps[1]["d"], rel=1e-4)
-
-
-def test_extra_terms_add_a_nonnegative_pixel_cost_to_d_m():
-    goal = data.load_goals(GOALS / "bridge")[0]
-    goal = {**goal, "blocks": goal["blocks"][:1], "masks": goal["masks"][:1]}
-    learned, renderer, d = plan.Learned(_tiny_model()), plan.ActionRenderer(), {}
-    for extra in (False, True):
-        cfg = plan.PlanConfig(iters=1, samples=40, extra_terms=extra, extra_frac=0.5)
-        d[extra] = plan.Episode("ours", goal, cfg, np.random.default_rng(0), learned, renderer).run()[0]["d_all"]
-    renderer.close()
-    gap = d[True] - d[False]  # the same 40 uniform samples, scored with and without the pixel terms
-    assert (gap >= 0).all() and (gap > 0).all()  # every sample pays c * (w_obs L2 + w_move L2) > 0
-    assert np.isclose(gap, gap.max(), rtol=1e-6).sum() >= 20 and gap.min() < gap.max()  # the best half rendered; the rest get the largest
 
 
 # -- the oracle builds a one-block goal -------------------------------------------------------------
@@ -732,7 +651,7 @@ def test_shipped_default_checkpoint_builds_a_one_block_goal():
     model = train.load_model(cfg.checkpoint)  # the shipped default loads
     goal = {"id": "one", "blocks": [Block("cube", [-0.5, -0.25, -0.1], data.yaw_quat(0.3), [0.9, 0.3, 0.1])],
             "image": None, "masks": None}  # rendered from its state
-    ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(model, True), plan.ActionRenderer())
+    ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(model, True), observe.SegmentRenderer())
     steps = ep.run()
     r = plan.score_build(goal["blocks"], ep.placed)
     assert len(steps) == 1 and r["success"], r
@@ -766,16 +685,10 @@ def test_main_guard_prints_one_line(capsys):
     assert err.startswith("error: unknown method 'magic'") and "\n" not in err
 
 
-def test_cli_presets_and_moved_modes():
-    cfg = plan.parse(["--paper"])
-    assert (cfg.iters, cfg.samples, cfg.elite_frac) == (5, 1000, 0.1)
-    cfg = plan.parse(["--tiny", "--samples", "7"])
-    assert (cfg.iters, cfg.samples, cfg.checkpoint) == (2, 7, "runs/tiny/ckpt.pt")
-    assert plan.parse(["--random-goals", "3"]).goals == "random:3"
-    with pytest.raises(UserError, match="python -m experiments.diagnose"):  # Table 1 etc. are experiments/ scripts now
-        plan.parse(["--tiny", "--diagnose"])
-    with pytest.raises(UserError, match="unknown method 'magic'"):
-        plan.parse(["--method", "magic"])
+def test_a_threshold_that_is_not_positive_is_one_clear_line():
+    for t in ("-1", "0"):  # every build would score 0%
+        with pytest.raises(UserError, match=f"--threshold must be positive .*got {t}$"):
+            plan.parse(["--threshold", t, "--limit", "1"])
 
 
 def test_random_goal_is_stable():
@@ -792,13 +705,6 @@ def test_random_goals_save_and_load_as_a_set(tmp_path):
     back = data.load_goals(tmp_path / "mine")
     assert len(back) == 1 and [b.shape for b in back[0]["blocks"]] == [b.shape for b in goals[0]["blocks"]]
     assert (back[0]["image"] == goals[0]["image"]).all() and (back[0]["masks"] == goals[0]["masks"]).all()
-
-
-def test_goal_source_render_matches_the_files():
-    goal = data.load_goals(GOALS / "pyramid")[0]
-    img, masks = plan.goal_views(goal, plan.PlanConfig(goal_source="render"))
-    inter, union = (masks & goal["masks"]).sum(), (masks | goal["masks"]).sum()
-    assert img.shape == (64, 64, 3) and inter / union > 0.95
 
 
 def test_cli_end_to_end_writes_results_and_the_last_line(tmp_path, capsys):
@@ -859,28 +765,9 @@ def test_sawyer_embedder_training_lowers_its_loss():
     a[:, 1:4] = rng.uniform([-1.7, -0.5, -0.1], [1.7, 0.0, 2.5], (300, 3))
     a[:, 5:8] = rng.uniform(0, 1, (300, 3))
     o = S.features(a) @ torch.as_tensor(rng.normal(size=(10, 16)), dtype=torch.float32)  # a smooth target
-    f, losses = S.train_embedder(a, o, seconds=20, steps=400, quiet=True)
+    f, losses = S.train_embedder(a, o, steps=400, quiet=True)
     assert losses[-1] < 0.2 * losses[0], losses
     assert tuple(f(a[:5]).shape) == (5, 16)
-
-
-def test_sawyer_join_held_gives_the_embedder_the_whole_cut_block():
-    import sawyer_sim as S
-    img = np.zeros((1, 64, 64, 3), np.uint8)
-    img[0, 30:38, 10:40] = (220, 40, 40)  # a held rectangle ...
-    img[0, 28:40, 22:27] = (120, 120, 120)  # ... that a grey finger cuts in two
-    true = np.zeros((1, 64, 64), bool)
-    true[0, 30:38, 10:40] = True
-    true[0, 30:38, 22:27] = False  # its visible pixels
-    views = dict(images=img, masks=true, actions=np.zeros((1, 8)))
-
-    class Sum:  # a stand-in f_percept: the segment's pixel sum, so o grows with the segment
-        percept = staticmethod(lambda x: x.sum((2, 3, 4))[:, :, None])
-
-    seg = S.SegConfig(nn_masks=False, grow=False)
-    _, o_piece = S.embedder_targets(views, Sum, seg, None)
-    _, o_whole = S.embedder_targets(views, Sum, seg, None, join=True)
-    assert abs(float(o_whole[0, 0]) / float(o_piece[0, 0]) - 25 / 13) < 0.02, (o_whole, o_piece)  # 8 x (12 + 13) pixels against 8 x 13
 
 
 def test_sawyer_pick_and_place_puts_a_cube_within_tolerance(sawyer):

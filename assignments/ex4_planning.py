@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-import plan  # noqa: F401  (plan.ActionDist, plan.algorithm1: read them)
+import plan  # noqa: F401  (read plan.ActionDist and the Algorithm 1 listing above plan.algorithm1, not its code)
 
 
 def nearest_goal(o_bar: torch.Tensor, O_goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -11,7 +11,7 @@ settings given, and prints one line
       cpu:  render ..% (.. ms/sample), percept ..%, ...
 
 from plan.py's timers (wall-clock; B is the process's CPU time, which a busy machine does not
-inflate).  A second line times line 6 alone (``plan.ActionRenderer`` on the same
+inflate).  A second line times line 6 alone (``observe.SegmentRenderer`` on the same
 number of random actions) in ms per sample.  The measured figures are in results/NOTES.md.
 """
 from __future__ import annotations
@@ -25,6 +25,7 @@ import torch
 import data
 import plan
 import train
+from observe import SegmentProcess, SegmentRenderer
 
 
 @dataclass
@@ -45,7 +46,7 @@ def bench(cfg: BenchPlanConfig) -> dict:
     oracle = cfg.method in plan.ORACLES
     learned = None if oracle else plan.Learned(train.load_model(cfg.checkpoint, cfg.device), cfg.method == "ours",
                                                cfg.device, cfg.batch, cfg.precision)
-    renderer = None if oracle else plan.RenderProcess() if cfg.render_process else plan.ActionRenderer()
+    renderer = None if oracle else SegmentProcess() if cfg.render_process else SegmentRenderer()
     ep = plan.Episode(cfg.method, goal, cfg, np.random.default_rng([cfg.seed, cfg.first]), learned, renderer)
     plan.TIMERS.clear()
     t0, c0 = time.perf_counter(), time.process_time()
@@ -58,7 +59,7 @@ def bench(cfg: BenchPlanConfig) -> dict:
     out = dict(seconds_per_action=sec, cpu_seconds_per_action=cpu, time_share=dict(plan.TIMERS),
                cpu_share=dict(plan.TIMERS.cpu), samples=dict(plan.TIMERS.n))
     if renderer is not None and cfg.render_samples:
-        A = plan.ActionDist(*plan.action_ranges(cfg)).sample(np.random.default_rng(1), cfg.render_samples)
+        A = plan.ActionDist(*plan.action_ranges()).sample(np.random.default_rng(1), cfg.render_samples)
         t0, c0 = time.perf_counter(), time.process_time()
         renderer(A)
         ms, cpu_ms = 1e3 * (time.perf_counter() - t0) / len(A), 1e3 * (time.process_time() - c0) / len(A)

@@ -23,7 +23,8 @@ import data
 import plan
 import train
 from experiments import common
-from plan import ActionDist, ActionRenderer, Episode, Learned, action_block, action_dist, block_error
+from observe import SegmentRenderer
+from plan import ActionDist, Episode, Learned, action_block, action_dist, block_error
 
 
 @dataclass
@@ -51,8 +52,7 @@ def search(ep: Episode, O_left: torch.Tensor, dist: ActionDist, rng: np.random.G
         seen.append((a, d))
         return d if r is None else (o_bar.double() - O_left[r].double()).norm(dim=1).numpy()
 
-    plan.search_actions(cfg.search, cost_fn, len(O_left), dist, rng, cfg.iters, cfg.samples, cfg.elite_frac,
-                        cfg.restarts)
+    plan.search_actions(cfg.search, cost_fn, len(O_left), dist, rng, cfg.iters, cfg.samples, cfg.elite_frac)
     a, d = np.concatenate([x for x, _ in seen]), np.concatenate([y for _, y in seen])
     return dict(x=a[int(np.argmin(d))], cost=float(d.min()))
 
@@ -119,7 +119,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
     model = train.load_model(cfg.checkpoint, cfg.device)
     torch.set_num_threads(cfg.threads)
     learned = {m: Learned(model, m == "ours", cfg.device, cfg.batch) for m in ("ours", "nophysics")}
-    renderer, rows = ActionRenderer(), []
+    renderer, rows = SegmentRenderer(), []
     for set_dir in data.goal_sets(cfg.goals):
         for j, goal in enumerate(data.load_goals(set_dir)[: cfg.limit or None]):
             rng, blocks = np.random.default_rng([cfg.seed, j]), goal["blocks"]

@@ -25,8 +25,9 @@ import train
 from data import Block, UserError, World, scene_world
 from experiments import common
 from perceive import segments as to_segments
-from plan import (A_X, A_Z, ActionRenderer, Episode, Learned, PlanConfig, action_block, action_dist, action_ranges,
-                  block_error, cem, frame, goal_views, score_build)
+from observe import SegmentRenderer
+from plan import (A_X, A_Z, Episode, Learned, PlanConfig, action_block, action_dist, action_ranges, block_error, cem,
+                  frame, goal_views, score_build)
 
 
 @dataclass
@@ -94,12 +95,12 @@ def predicted_outcome(learned: Learned, seg: np.ndarray, mask: np.ndarray, S_cur
     return train.to_uint8(learned.model.render(O_bar, None)[0][0])
 
 
-def figure_heatmaps(cfg: PlanConfig, model, goal: dict, renderer: ActionRenderer, bins=(32, 28)) -> np.ndarray:
+def figure_heatmaps(cfg: PlanConfig, model, goal: dict, renderer: SegmentRenderer, bins=(32, 28)) -> np.ndarray:
     """Fig. 7: goal | scores (-d, bright = good) of the first action over its drop position (x, z)
     on a grid, ours | the same for no physics.  Shape, depth, yaw and colour are those of the
     action each method chose (white square)."""
-    lo, hi = action_ranges(cfg)
-    row = [goal_views(goal, cfg)[0]]
+    lo, hi = action_ranges()
+    row = [goal_views(goal)[0]]
     for method in ("ours", "nophysics"):
         learned = Learned(model, physics=method == "ours", device=cfg.device, batch=cfg.batch)
         ep = Episode(method, goal, cfg, np.random.default_rng(cfg.seed), learned, renderer)
@@ -114,13 +115,13 @@ def figure_heatmaps(cfg: PlanConfig, model, goal: dict, renderer: ActionRenderer
     return data.image_grid([row])
 
 
-def figure_trajectory(cfg: PlanConfig, learned: Learned, goal: dict, renderer: ActionRenderer) -> np.ndarray:
+def figure_trajectory(cfg: PlanConfig, learned: Learned, goal: dict, renderer: SegmentRenderer) -> np.ndarray:
     """Fig. 6: at each step of one build, (a) the scored samples of the first (uniform) CEM
     iteration over (x, z), (b) the chosen block as observed, (c) the model's prediction
     f_render(O_bar) after dropping it, (d) what MuJoCo made of it."""
-    lo, hi = action_ranges(cfg)
+    lo, hi = action_ranges()
     ep = Episode("ours", goal, cfg, np.random.default_rng(cfg.seed), learned, renderer)
-    rows = [[goal_views(goal, cfg)[0]]]
+    rows = [[goal_views(goal)[0]]]
 
     def show(step):
         n0 = cfg.samples  # the first iteration's samples
@@ -139,12 +140,12 @@ def figure_trajectory(cfg: PlanConfig, learned: Learned, goal: dict, renderer: A
 
 
 @torch.no_grad()
-def figure_tallest(cfg: PlanConfig, learned: Learned, renderer: ActionRenderer, n_blocks: int = 4,
+def figure_tallest(cfg: PlanConfig, learned: Learned, renderer: SegmentRenderer, n_blocks: int = 4,
                    samples: int = 150, iters: int = 2) -> np.ndarray:
     """Fig. 9a: maximise the height of a tower.  No goal image: the score of a sample is the highest
     non-black pixel row of f_render(O_bar) of the scene after dropping it (the sky is black)."""
     rng = np.random.default_rng(cfg.seed)
-    world, placed, row = scene_world(n_blocks, cfg.shadows), [], []
+    world, placed, row = scene_world(n_blocks), [], []
     model = learned.model
     for _ in range(n_blocks):
         world.reset(placed)
@@ -168,7 +169,7 @@ def figure_tallest(cfg: PlanConfig, learned: Learned, renderer: ActionRenderer, 
 
 
 @torch.no_grad()
-def figure_stabilise(cfg: PlanConfig, learned: Learned, renderer: ActionRenderer, set_dir: Path, k: int = 3) -> np.ndarray:
+def figure_stabilise(cfg: PlanConfig, learned: Learned, renderer: SegmentRenderer, set_dir: Path, k: int = 3) -> np.ndarray:
     """Fig. 9b: make an observed block, held in the air, stable with other blocks.  Its designed
     (held) pose from goals.json is the goal; k actions are planned at once (joint CEM over k x 8
     numbers): the first k-1 are supports, and the cost is the distance between the last block's
@@ -189,7 +190,7 @@ def figure_stabilise(cfg: PlanConfig, learned: Learned, renderer: ActionRenderer
 
     dist = action_dist(cfg, k)
     best = cem(cost, dist, rng, cfg.iters, max(cfg.samples // 2, 20), cfg.elite_frac)["x"]  # (k, 8)
-    world, placed = scene_world(k, cfg.shadows), []
+    world, placed = scene_world(k), []
     row = [np.where(mask_g[..., None], seg_g, 0).astype(np.uint8)]
     for j in range(k):
         placed = world.drop(placed, action_block(best[j]), cfg.settle_steps)
@@ -221,7 +222,7 @@ def figures(cfg: FiguresConfig) -> None:
     torch.set_num_threads(cfg.threads)
     model = train.load_model(cfg.checkpoint, cfg.device)
     learned = Learned(model, True, cfg.device, cfg.batch)
-    renderer = ActionRenderer()
+    renderer = SegmentRenderer()
     goal = data.load_goals(sets["pyramid"])[0]
     out = Path(cfg.out)
     data.write_json(out / "figures_config.json", asdict(cfg))

@@ -164,7 +164,7 @@ def _worker(cfg: CollectConfig):
     if "learned" not in _WORKER:
         torch.set_num_threads(cfg.threads)
         _WORKER["learned"] = plan.Learned(train.load_model(cfg.checkpoint), True, "cpu", 500, "fp32")
-        _WORKER["renderer"] = plan.ActionRenderer()
+        _WORKER["renderer"] = plan.SegmentRenderer()
         _WORKER["world"] = data.World(K_MAX)
     return _WORKER
 
@@ -178,10 +178,10 @@ def plan_config(cfg: CollectConfig, i: int) -> plan.PlanConfig:
 def goal_of(cfg: CollectConfig, i: int) -> dict:
     rng = np.random.default_rng([cfg.seed, 31, i])
     n = int(rng.integers(cfg.min_blocks, cfg.max_blocks + 1))
-    for _ in range(5):
+    for tries in range(12):  # a dead end: another draw, and every third one a block fewer
         try:
-            return dict(data.random_goal(rng, n), id=f"random{i}")
-        except UserError:  # a dead end: another draw
+            return dict(data.random_goal(rng, max(n - tries // 3, cfg.min_blocks)), id=f"random{i}")
+        except UserError:
             continue
     raise UserError(f"no stable structure of {n} blocks for goal {i}")
 

@@ -10,12 +10,13 @@ goals/sawyer from camera images (O2P2, Janner et al. ICLR 2019, Sec. 4.4 and app
     python -m experiments.sawyer_eval --diagnose-shapes       # each goal rectangle's cost against cubes in its place
     python -m experiments.sawyer_eval --make-goals            # (re)write goals/sawyer
 
-``--layer-cut`` (beyond the paper) and ``--no-edge-aware`` (the old chaining) change the
+``--layer-cut`` (beyond the paper: it uses the blocks' known height; ``LayerCutBuilder``, through
+``segment``'s ``refine`` hook) and ``--no-edge-aware`` (the plain chaining) change the
 segmentation for every one of these.  Outputs go under runs/sawyer/ by default: OUT.json (every
 goal, the config), OUT.png (goal | final camera image, green = built) and OUT_strip.png (the
 first build frame by frame); the probe writes runs/sawyer/probe.json and probe.png.  The committed
 results are refreshed with ``--out results/sawyer_eval --strip results/sawyer_strip.png`` (and
-``--true-actions --out results/sawyer_true_actions``).  Measured numbers: README, section 4.
+``--true-actions --out results/sawyer_true_actions``).  Measured numbers: README and results/NOTES.md.
 """
 from __future__ import annotations
 
@@ -28,12 +29,14 @@ import numpy as np
 import torch
 
 import data
+import mujoco  # after data: data sets MUJOCO_GL
 import plan
 from data import Block, UserError
 from experiments.closed_loop import supports
 from experiments.common import parse_seeds
-from plan import A_SHAPE, A_X
-from sawyer_sim import PICKABLE, SHAPES, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, segment
+from observe import A_SHAPE, A_X
+from perceive import images
+from sawyer_sim import PICKABLE, SHAPES, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, pixel_terms, segment
 
 
 @dataclass
@@ -59,6 +62,8 @@ class SawyerEvalConfig(SawyerConfig):
     "instead of building: for each goal rectangle that rests on others, teacher-forced (the layers below it in place), d_m and the two pixel terms of the true rectangle and of cubes in its place"
     seeds: str = ""
     "comma-separated seeds, e.g. 0,1: one evaluation each (PREFIX_seedS.*), then their mean (one run varies by about 2 goals)"
+    layer_cut: bool = False
+    "beyond the paper: also split segments at the image rows where the block layers (0.8 high) meet; never for the held-block views"
 
 
 PRESETS = {"tiny": dict(limit=2, samples=60, iters=2, embed_steps=300),
@@ -112,7 +117,7 @@ def evaluate(cfg: SawyerEvalConfig, builder: Builder | None = None) -> dict:
     out = cfg.out or "runs/sawyer/eval"
     strip = cfg.strip or f"{out}_strip.png"
     goals = load_sawyer_goals(cfg)
-    builder = builder or Builder(cfg)
+    builder = builder or make_builder(cfg)
     prog = data.Progress(len(goals), unit="goals", name="sawyer", every=0.0)
     results, pics = [], []
     for j, g in enumerate(goals):
@@ -214,19 +219,25 @@ def probe_segments(cfg: SawyerEvalConfig) -> dict:
     t0 = time.time()
     w = SawyerWorld(6)
     seg = SegConfig(mean_fill=False, nn_masks=False, edge_aware=cfg.edge_aware, absorb_thin=cfg.absorb_thin, grow=cfg.grow)
-    real = replace(seg, layer_rows=tuple(w.layer_rows("real")) if cfg.layer_cut else ())
-    train_cam = replace(seg, layer_rows=tuple(w.layer_rows("cam")) if cfg.layer_cut else ())
+
+    def refine(camera):  # segment's hook: --layer-cut at this camera's layer rows, else none
+        if not cfg.layer_cut:
+            return None
+        rows = layer_rows(w, camera)
+        return lambda m: layer_cut(m, rows, seg.min_pixels)
+
+    real, train_cam = refine("real"), refine("cam")
     rows, pics = [], []
     for kind, gid, blocks in probe_views(goals, np.random.default_rng([cfg.seed, 7])):
         w.reset(blocks)
         img = w.camera()
         true = w.camera_masks()
-        masks = segment(img, real, None)[1]
+        masks = segment(img, seg, None, None, real)[1]
         rows.append(dict(kind=kind, goal=gid, **overlap(masks, true)))
         if kind == "goal images":
             pics.append([img, label_image(masks), label_image(true)])
     for g in goals:  # the stored goal images: the training camera, no shadows or noise
-        masks = segment(g["image"], train_cam, None)[1]
+        masks = segment(g["image"], seg, None, None, train_cam)[1]
         rows.append(dict(kind="stored goal images", goal=g["id"], **overlap(masks, g["masks"][g["masks"].any((1, 2))])))
     w.close()
     summary = {}
@@ -262,6 +273,73 @@ def label_image(masks: np.ndarray) -> np.ndarray:
     return img
 
 
+# ----------------------------------------------------------------------------------------------
+# Beyond the paper: --layer-cut splits segments where the block layers meet
+# ----------------------------------------------------------------------------------------------
+def layer_rows(w: SawyerWorld, camera: str = "real", y: float = 0.15, layers: int = 3) -> list[float]:
+    """The image rows (64 x 64, row 0 at the top, as ``camera()``) where blocks resting in layers
+    meet, z = FLOOR_Z + 0.8 k (k = 1..layers), seen on the blocks' front faces at the workspace's
+    middle depth (y = -0.25 + 0.4): pinhole projection with the camera's pose and fovy."""
+    m, d = w.model, w.data
+    mujoco.mj_forward(m, d)  # the camera's pose (fixed in the world) is valid after a forward pass
+    c = m.camera(camera).id
+    pos, R = d.cam_xpos[c], d.cam_xmat[c].reshape(3, 3)  # R: the camera's axes (columns) in the world
+    f = data.IMG / 2 / np.tan(np.radians(m.cam_fovy[c]) / 2)  # focal length in pixels
+    rows = []
+    for k in range(1, layers + 1):
+        p = R.T @ (np.array([0.0, y, data.FLOOR_Z + 2 * data.HALF["cube"][2] * k]) - pos)  # camera frame, looks along -z
+        rows.append(float(data.IMG / 2 + f * p[1] / -p[2]))  # the image is flipped: the camera's up is world -z
+    return rows
+
+
+def layer_cut(masks: np.ndarray, rows, min_pixels: int = 20) -> np.ndarray:
+    """Split every mask at the image ``rows`` where the block layers meet (blocks are 0.8 high, so
+    blocks at rest on each other meet there), so that two stacked blocks of one colour become two
+    segments.  A piece smaller than ``min_pixels`` or than 3 rows (a quarter of a layer: the rows
+    are known to a pixel) stays with the nearest larger piece of its mask.  bool (K, H, W) ->
+    bool (K', H, W), largest first.
+
+    >>> m = np.zeros((1, 8, 4), bool); m[0, 1:7] = True
+    >>> layer_cut(m, [4.0], 4).sum((1, 2)).tolist(), layer_cut(m, [6.0], 4).sum((1, 2)).tolist()
+    ([12, 12], [24])
+    """
+    if not len(rows) or not len(masks):
+        return masks
+    H = masks.shape[1]
+    band = np.searchsorted(np.sort(np.asarray(rows, float)), np.arange(H) + 0.5)  # (H,) the layer of each image row
+    out = []
+    for m in masks:
+        size = np.bincount(band, weights=m.sum(1), minlength=len(rows) + 1)  # pixels of m in each layer
+        height = np.bincount(band, weights=m.any(1), minlength=len(rows) + 1)  # rows of m in each layer
+        present = np.flatnonzero(size)
+        big = present[(size[present] >= min_pixels) & (height[present] >= 3)]
+        big = big if len(big) else present[[size[present].argmax()]]
+        owner = big[np.abs(np.arange(len(size))[:, None] - big[None]).argmin(1)]  # each layer -> nearest big layer
+        out += [m & (owner[band] == b)[:, None] for b in big]
+    out = np.stack(out)
+    return out[np.argsort(-out.sum((1, 2)), kind="stable")]
+
+
+class LayerCutBuilder(Builder):
+    """``--layer-cut``: the method's Builder whose camera segments (goal and line 3, not the
+    embedder's held-block views, which hang at any height) are cut at the real camera's layer
+    rows, through ``segment``'s ``refine`` hook (not with ``--oracle-masks``)."""
+
+    def __init__(self, cfg: SawyerConfig, quiet: bool = False):
+        super().__init__(cfg, quiet)
+        self.rows = layer_rows(self.world)
+
+    def observe_camera(self) -> torch.Tensor:
+        img, oracle = self.world.camera(), self.cfg.oracle_masks
+        cut = None if oracle else (lambda m: layer_cut(m, self.rows, self.seg.min_pixels))
+        segs, _ = segment(img, self.seg, self.index, self.world.camera_masks() if oracle else None, cut)
+        return images(segs) if len(segs) else torch.zeros(0, 3, data.IMG, data.IMG)
+
+
+def make_builder(cfg: SawyerEvalConfig) -> Builder:
+    return LayerCutBuilder(cfg) if cfg.layer_cut else Builder(cfg)
+
+
 def rectangle_steps(goal: dict) -> list[tuple[int, list[Block]]]:
     """The goal's rectangles that rest on other blocks (closed_loop.supports), each with the blocks of
     the layers below it (here the cube under it and the rectangle on the floor beside it, which
@@ -280,8 +358,8 @@ def diagnose_shapes(cfg: SawyerEvalConfig, builder: Builder | None = None) -> di
     """Why cubes go where rectangles belong: for each goal rectangle resting on others, the layers
     below it in place (teacher-forced), the cost of the true rectangle against the cheapest cube
     at its place or 0.2-0.4 beside it along x, split into d_m, the observed-segment term and the
-    before/after-physics term (plan.pixel_terms, every sample rendered)."""
-    builder = builder or Builder(cfg)  # (fits the embedder: outside no_grad)
+    before/after-physics term (sawyer_sim.pixel_terms, every sample rendered)."""
+    builder = builder or make_builder(cfg)  # (fits the embedder: outside no_grad)
     w, learned = builder.world, builder.learned
     f_render = lambda O: builder.model.render(O, None)
     rows = []
@@ -305,7 +383,7 @@ def diagnose_shapes(cfg: SawyerEvalConfig, builder: Builder | None = None) -> di
                 a = np.concatenate([rect[None], cubes])  # (6, 8): the rectangle, then the cubes
                 o_m, o_bar, d_m, g_m = plan.score_actions(a, builder.renderer, learned.percept, learned.physics_new,
                                                           O_curr, O_goal, builder.embed if cfg.embedder else None)
-                terms = [plan.pixel_terms(f_render, O_goal, S_goal, wo, wm, 1.0)(a, o_m, o_bar, g_m.numpy()).numpy()
+                terms = [pixel_terms(f_render, O_goal, S_goal, wo, wm, 1.0)(a, o_m, o_bar, g_m.numpy()).numpy()
                          for wo, wm in ((cfg.w_obs, 0.0), (0.0, cfg.w_move))]
                 d, obs, move = d_m.numpy(), terms[0], terms[1]
                 total = d + obs + move
@@ -338,7 +416,7 @@ def evaluate_seeds(cfg: SawyerEvalConfig) -> dict:
     embedder do not depend on the seed), each to PREFIX_seedS; the last line is the mean."""
     seeds = parse_seeds(cfg.seeds)
     out = cfg.out or "runs/sawyer/eval"
-    builder = Builder(cfg)
+    builder = make_builder(cfg)
     built = []
     for s in seeds:
         built.append(evaluate(replace(cfg, seed=s, out=f"{out}_seed{s}", strip=cfg.strip and f"{cfg.strip[:-4]}_seed{s}.png"),
@@ -357,8 +435,6 @@ def main(argv=None):
         raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
     if cfg.search not in plan.SEARCHES:
         raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(plan.SEARCHES)}")
-    if cfg.search == "restarts":
-        plan.check_split("restarts", cfg.samples, cfg.restarts)
     if cfg.seeds:
         parse_seeds(cfg.seeds)  # a bad list is refused before anything runs
     builds = not (cfg.make_goals or cfg.probe_segments or cfg.true_actions or cfg.diagnose_shapes)

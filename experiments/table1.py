@@ -2,7 +2,7 @@
 planning method on the goal towers, built with plan.py's Algorithm 1.
 
     python -m experiments.table1 --goals goals --limit 10 --table-methods ours   # Ours on the 60 goals of the README
-    python -m experiments.table1 --paper --limit 10 --table-methods nophysics,ours,ours:per-goal,ours:restarts
+    python -m experiments.table1 --paper --limit 10 --table-methods nophysics,ours,ours:per-goal
 
 Every entry of --table-methods, METHOD or METHOD:SEARCH (plan.py's --search for that row), runs
 ``plan.run`` on each tower set (per-goal results under runs/plan/METHOD or runs/plan/METHOD-SEARCH),
@@ -10,7 +10,7 @@ and one markdown table is printed and written to --table-out, with a json of its
 and the accuracy-vs-threshold plot (TABLE_accuracy.png) beside it.  One row per entry: successes
 per set, seconds per action, and the closed-loop first errors of its failed builds
 (experiments/closed_loop.py).  ``savp`` in --table-methods adds the column that
-``python -m experiments.savp --table`` built (read from --savp-dir; experiments/savp.py).  The
+``python -m experiments.unet_baseline --table`` built (read from --savp-dir; experiments/unet_baseline.py).  The
 default goes under runs/; ``--table-out results/table1.md`` refreshes the committed table.  The
 bare command runs No physics and Ours on 3 goals per set (about 5 minutes on 2 cores).
 """
@@ -48,13 +48,15 @@ class Table1Config(plan.PlanConfig):
     table_sets: str = ""
     "sets, comma-separated names (empty = the six tower sets of Table 1 found under --goals)"
     savp_dir: str = "runs/savp/table"
-    "where `python -m experiments.savp --table` wrote its builds (the savp row, when --table-methods names savp)"
+    "where `python -m experiments.unet_baseline --table` wrote its builds (the savp row, when --table-methods names savp)"
     reuse: bool = False
     "read a set's builds from OUT/ROW/ when an earlier run made them with the same checkpoint, goals and search (rows can then run as parallel processes and be joined)"
 
 
-REUSE_KEYS = ("checkpoint", "search", "restarts", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples",
-              "action_range", "footprint", "seed", "threshold", "goal_source", "extra_terms", "w_obs", "w_move", "extra_frac")
+REUSE_KEYS = ("checkpoint", "search", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples", "footprint",
+              "seed", "threshold")
+RETIRED = dict(action_range="train", goal_source="files", extra_terms=False, oracle_shadows=False,
+               shadows=False)  # fields of summaries written before these variants left plan.py (a728ab4): reused only at these values
 
 
 def covers(made: dict, want: dict) -> bool:
@@ -76,7 +78,8 @@ def reusable(cfg: Table1Config, folder: Path, s: Path, m: str, search: str) -> d
         return None
     summ = json.loads(f.read_text())
     want = {**asdict(cfg), "method": m, "search": search}
-    same = all(summ["config"].get(k, PLAN_DEFAULTS.get(k)) == want.get(k) for k in REUSE_KEYS) and summ.get("method") == m
+    same = (all(summ["config"].get(k, PLAN_DEFAULTS.get(k)) == want.get(k) for k in REUSE_KEYS) and summ.get("method") == m
+            and all(summ["config"].get(k, v) == v for k, v in RETIRED.items()))
     return summ if same and covers(summ["config"], want) else None
 
 
@@ -108,7 +111,7 @@ def records(folder: Path, set_dir: Path, goals: list[dict]) -> list[dict]:
     paths = [folder / set_dir.name / f"{g['id']}.json" for g in goals]
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
-        raise UserError(f"no build record {missing[0]}" + (" (run `python -m experiments.savp --table` with the "
+        raise UserError(f"no build record {missing[0]}" + (" (run `python -m experiments.unet_baseline --table` with the "
                                                            "same --goals and --limit first)" if "savp" in str(folder) else ""))
     return [json.loads(p.read_text()) for p in paths]
 
@@ -146,7 +149,7 @@ def table(cfg: Table1Config, path: str = "") -> str:
                            seconds_per_action=sum(r["seconds"] for r in recs) / max(n_act, 1),
                            closed_loop=closed_loop.shares(recs, cfg.threshold), curve=plan.accuracy_curve(recs))
     budget = (f"--search {cfg.search} unless named, CEM {cfg.iters}x{cfg.samples}, oracles {cfg.oracle_iters}x"
-              f"{cfg.oracle_samples}, --action-range {cfg.action_range}{' --footprint' if cfg.footprint else ''}, "
+              f"{cfg.oracle_samples}{', --footprint' if cfg.footprint else ''}, "
               f"{'all' if not cfg.limit else cfg.limit} goals/set from goal {cfg.first}")
     head = ("| | paper | all | " + " | ".join(s.name for s in sets)
             + " | s/action | closed-loop first error of the failed builds |")

@@ -51,14 +51,14 @@ def test_goal_file_with_unknown_shape_is_refused(tmp_path):
 def test_table1_with_the_object_oracle_on_one_goal(tmp_path, capsys):
     out = tmp_path / "t.md"
     row = table1.table(table1.parse(["--goals", str(GOALS / "air-cube"), "--limit", "1", "--table-methods",
-                                     "oracle-objects,oracle-objects:restarts", "--oracle-iters", "2",
+                                     "oracle-objects,oracle-objects:per-goal", "--oracle-iters", "2",
                                      "--oracle-samples", "20", "--out", str(tmp_path / "plan"), "--table-out", str(out)]))
     lines = out.read_text().splitlines()
     assert lines[2].startswith("| | paper | all | air-cube | s/action |"), lines
     assert row == lines[4] and row.startswith("| Oracle (objects) | 92% | 100% (1/1) | 1/1 | "), lines
-    assert lines[5].startswith("| Oracle (objects), restarts | 92% | ") and "out-of-order step: 0" in lines[5], lines
+    assert lines[5].startswith("| Oracle (objects), per-goal | 92% | ") and "out-of-order step: 0" in lines[5], lines
     assert (tmp_path / "plan/oracle-objects/summary_air-cube.json").exists()
-    assert json.loads((tmp_path / "plan/oracle-objects-restarts/summary_air-cube.json").read_text())["search"] == "restarts"
+    assert json.loads((tmp_path / "plan/oracle-objects-per-goal/summary_air-cube.json").read_text())["search"] == "per-goal"
     assert (tmp_path / "t_accuracy.png").exists() and (tmp_path / "t.json").exists()
     assert capsys.readouterr().out.strip().splitlines()[-1].startswith(f"wrote {out}")
     # --reuse reads the builds made the same way, and rebuilds a row whose budget changed
@@ -102,13 +102,6 @@ def test_sawyer_eval_refuses_a_goal_set_with_a_pyramid():
     assert rc == 2 and "error:" in log and "cannot pick" in log and "Traceback" not in log, log
 
 
-def test_moved_plan_flags_point_to_their_scripts():
-    p = subprocess.run([sys.executable, "plan.py", "--table"], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2 and "python -m experiments.table1" in p.stderr and "Traceback" not in p.stderr, p.stderr
-    with pytest.raises(data.UserError, match="python -m experiments.figures"):
-        plan.parse(["--figures"])
-
-
 # ---------------------------------------------------------------------------------------------
 # The Sawyer's segmentation (sawyer_sim.py, Sec. 4.4) and its count probe (sawyer_eval --probe-segments)
 # ---------------------------------------------------------------------------------------------
@@ -139,11 +132,11 @@ def test_a_single_rendered_block_is_not_split_and_the_layer_cut_splits_a_one_col
     w.reset([data.Block("cube", [0.0, -0.25, -0.1], data.yaw_quat(0.0), red),
              data.Block("horizontal_rectangle", [0.0, -0.25, 0.7], data.yaw_quat(0.0), red)])
     img, true = w.camera(), w.camera_masks()
-    rows = w.layer_rows()
+    rows = sawyer_eval.layer_rows(w)
     mid = [float(np.flatnonzero(t.any(1)).mean()) for t in true]  # the cube's and the rectangle's middle rows
     assert mid[1] < rows[0] < mid[0] and abs(rows[0] - rows[1] - 12) < 1  # layers 0.8 apart are ~12 rows here
     assert len(S.segment(img, seg, None)[1]) == 1  # the paper's rule cannot split one colour
-    cut = S.segment(img, S.SegConfig(nn_masks=False, layer_rows=tuple(rows)), None)[1]
+    cut = S.segment(img, seg, None, None, lambda m: sawyer_eval.layer_cut(m, rows))[1]  # --layer-cut, by the refine hook
     assert len(cut) == 2 and all((c & t).sum() / (c | t).sum() > 0.8 for c, t in zip(cut, true[[1, 0]])), cut.sum((1, 2))  # IoU 0.95, 0.83
     w.close()
 
@@ -199,7 +192,9 @@ def test_diagnose_shapes_scores_each_resting_rectangle_against_cubes(tmp_path):
     assert [(r["goal"], r["block"]) for r in summary["rows"]] == [(1, 1), (1, 2)], summary["rows"]
     assert summary["cube_wins_d"] == 0 and (tmp_path / "shapes.json").exists()
     for r in summary["rows"]:
-        assert r["segments"] == 3 and min(r["rect"]["obs"], r["rect"]["move"], r["cube"]["move"]) >= 0, r
+        total = lambda who: sum(r[who][t] for t in ("d", "obs", "move"))  # d_m + the two pixel terms
+        assert r["segments"] == 3 and r["rect"]["obs"] > 0 and r["cube"]["move"] > 0, r  # the terms were rendered
+        assert r["cube_wins_total"] == (total("cube") < total("rect")), r  # and the verdict is on their sum
 
 
 def test_closed_loop_report_names_each_search_beside_the_teacher_forced_shares(tmp_path):
@@ -224,10 +219,10 @@ def test_closed_loop_report_names_each_search_beside_the_teacher_forced_shares(t
 def test_every_config_prints_its_help(capsys):
     """Every script's --help (argparse %-formats help strings: a bare % in a field's docstring broke it once)."""
     import train
-    from experiments import bench_plan, bench_train, savp, validate
+    from experiments import bench_plan, bench_train, unet_baseline, validate
     configs = [data.DataConfig, train.TrainConfig, plan.PlanConfig, sawyer_eval.SawyerEvalConfig, bench_plan.BenchPlanConfig,
                bench_train.BenchConfig, compare_goals.CompareConfig, diagnose.DiagnoseConfig, figures.FiguresConfig,
-               savp.SavpConfig, table1.Table1Config, validate.ValidateConfig]
+               unet_baseline.UNetBaselineConfig, table1.Table1Config, validate.ValidateConfig]
     for cls in configs:
         with pytest.raises(SystemExit) as e:
             data.cli(cls, {}, ["--help"])
@@ -249,3 +244,8 @@ def test_validate_builds_once_per_seed_and_prints_the_mean(tmp_path, capsys):
     assert (tmp_path / "o2p2_medium").is_dir() and (tmp_path / "o2p2_medium_seed1").is_dir()
     with pytest.raises(data.UserError, match="repeats a seed"):
         validate.main(args + ["--seeds", "0,0"])
+
+
+def test_validate_refuses_a_file_that_is_not_a_checkpoint_by_name():
+    rc, log = run("experiments.validate", "/etc/passwd", "--limit", "1")
+    assert rc == 2 and "/etc/passwd is not an O2P2 checkpoint" in log and "Traceback" not in log, log

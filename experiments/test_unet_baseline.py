@@ -1,6 +1,7 @@
-"""experiments/test_savp.py -- smoke tests of the black-box pixel predictor and its planning (experiments/savp.py).
+"""experiments/test_unet_baseline.py -- smoke tests of the U-Net stand-in for SAVP and its planning
+(experiments/unet_baseline.py).
 
-    python -m pytest -q experiments/test_savp.py experiments/savp.py   # these tests and the file's doctests
+    python -m pytest -q experiments/test_unet_baseline.py experiments/unet_baseline.py   # these tests and the file's doctests
 """
 from pathlib import Path
 
@@ -9,10 +10,11 @@ import pytest
 import torch
 
 import data
+import observe
 import plan
 import train
 from data import Block, UserError
-from experiments import savp
+from experiments import unet_baseline as ub
 from perceive import images
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,16 +41,21 @@ def random_vgg() -> "train.VGGFeatures":
     return train.VGGFeatures(sd)
 
 
-def test_predictor_output_shape_and_range():
+def test_predictor_keeps_I0_where_its_mask_is_one_and_paints_its_colours_elsewhere():
+    """I1_hat = m * I0 + (1 - m) * c, with channel 0 of the head the mask's logit and 1-3 the colours':
+    with the head's weights zero its biases alone set m and c."""
     torch.manual_seed(0)
-    m = savp.UNet(width=4, levels=3)
+    m = ub.UNet(width=4, levels=3)
     I0 = torch.rand(3, 3, 64, 64)
-    assert (m(I0) - I0).abs().max() < 0.07  # untrained: it copies I0, m = 0.88 mixing in c = 0.5
+    with torch.no_grad():
+        m.head.weight.zero_()
+        m.head.bias.copy_(torch.tensor([30.0, -1.0, 0.0, 1.0]))  # m = 1: I0 kept
+    torch.testing.assert_close(m(I0), I0)
+    with torch.no_grad():
+        m.head.bias[0] = -30.0  # m = 0: every pixel is c = sigmoid(-1, 0, 1), whatever I0
+    c = torch.sigmoid(torch.tensor([-1.0, 0.0, 1.0])).view(1, 3, 1, 1)
+    torch.testing.assert_close(m(I0), c.expand(3, 3, 64, 64))
     torch.nn.init.normal_(m.head.weight, std=2.0)  # now the network's own output shows
-    for x in (I0, torch.zeros(3, 3, 64, 64), torch.ones(3, 3, 64, 64)):
-        y = m(x)
-        assert tuple(y.shape) == (3, 3, 64, 64)
-        assert torch.isfinite(y).all() and y.min() >= 0 and y.max() <= 1
     assert (m(I0) - I0).abs().max() > 0.05
 
 
@@ -56,8 +63,8 @@ def test_training_steps_lower_the_loss_on_a_fixed_batch():
     """L2 + L_VGG (random VGG weights) on one fixed batch: a held block above a grey floor falls 4
     pixels.  One step lowers the batch's loss; 30 steps lower it by more than a tenth."""
     torch.manual_seed(0)
-    cfg = savp.SavpConfig(width=4, levels=3, vgg_batch=1, lr=3e-3)
-    m = savp.UNet(cfg.width, cfg.levels)
+    cfg = train.TrainConfig(vgg_batch=1, lr=3e-3)  # the U-Net trains with train.py's settings
+    m = ub.UNet(width=4, levels=3)
     opt = torch.optim.Adam(m.parameters(), lr=cfg.lr)
     I0 = torch.zeros(4, 3, 64, 64)
     I0[:, :, 32:] = 0.6  # the floor
@@ -73,10 +80,10 @@ def test_training_steps_lower_the_loss_on_a_fixed_batch():
             return sum(train.image_losses(m(I0), I1, vgg, cfg.vgg_weight, sigma2, cfg.vgg_batch)).item()
 
     before = loss()
-    assert savp.train_step(m, opt, I0, I1, vgg, sigma2, cfg, "cpu", "fp32")["loss"] == pytest.approx(before, rel=1e-5)
+    assert ub.train_step(m, opt, I0, I1, vgg, sigma2, cfg, "cpu", "fp32")["loss"] == pytest.approx(before, rel=1e-5)
     assert loss() < before
     for _ in range(29):
-        savp.train_step(m, opt, I0, I1, vgg, sigma2, cfg, "cpu", "fp32")
+        ub.train_step(m, opt, I0, I1, vgg, sigma2, cfg, "cpu", "fp32")
     assert loss() < 0.9 * before, (loss(), before)
 
 
@@ -94,22 +101,22 @@ def test_planning_on_a_one_block_goal_picks_a_nearer_prediction_than_random():
     torch.manual_seed(0)
     goal = one_block_goal()
     cfg = plan.PlanConfig(iters=2, samples=100, threads=1)
-    f_pixels = savp.UNet(width=4, levels=3)
+    f_pixels = ub.UNet(width=4, levels=3)
     with torch.no_grad():
         f_pixels.head.bias[0] = 30.0  # m = 1: I1_hat = I0
-    predictor = savp.Pixels(f_pixels)
-    renderer = plan.ActionRenderer()
-    ep = savp.PixelEpisode("savp", goal, cfg, np.random.default_rng(0), predictor, renderer)
+    predictor = ub.Pixels(f_pixels)
+    renderer = observe.SegmentRenderer()
+    ep = ub.PixelEpisode("savp", goal, cfg, np.random.default_rng(0), predictor, renderer)
     scene = ep.scene()
-    I_goal = images(plan.goal_views(goal, cfg)[0])
+    I_goal = images(plan.goal_views(goal)[0])
 
     def distance(actions):  # ||f_pixels(I0_m) - I_goal||_2, computed here apart from algorithm1
-        I0_m = np.stack([savp.compose(scene, *renderer.segment(plan.action_block(a))) for a in actions])
+        I0_m = np.stack([ub.compose(scene, *renderer.segment(observe.action_block(a))) for a in actions])
         return (predictor(images(I0_m)) - I_goal).flatten(1).norm(dim=1).numpy()
 
     steps = ep.run()
     chosen = steps[0]["action"]
-    rand = plan.ActionDist(*plan.action_ranges(cfg)).sample(np.random.default_rng(1), 16)
+    rand = plan.ActionDist(*plan.action_ranges()).sample(np.random.default_rng(1), 16)
     d_chosen, d_rand = distance(chosen[None])[0], distance(rand)
     renderer.close()
     assert len(steps) == 1 and d_chosen == pytest.approx(steps[0]["d"], rel=1e-4)
@@ -121,28 +128,28 @@ def test_planning_on_a_one_block_goal_picks_a_nearer_prediction_than_random():
 def test_planning_without_weights_names_the_training_command(tmp_path, capsys):
     args = ["--table", "--goals", str(GOALS / "pyramid"), "--weights", str(tmp_path / "none.pt")]
     with pytest.raises(SystemExit) as e:
-        data.main_guard(lambda: savp.main(args))
+        data.main_guard(lambda: ub.main(args))
     err = capsys.readouterr().err.strip()
     assert e.value.code == 2 and "\n" not in err
-    assert err.startswith("error: no trained pixel predictor") and savp.TRAIN_COMMAND in err
-    with pytest.raises(UserError, match="is an O2P2 checkpoint, not the savp pixel predictor"):
-        savp.main(["--figure", "--goals", str(GOALS / "pyramid"), "--weights", str(ROOT / "results/o2p2_medium.pt")])
+    assert err.startswith("error: no trained pixel predictor") and ub.TRAIN_COMMAND in err
+    with pytest.raises(UserError, match=r"is an O2P2 checkpoint, not the U-Net pixel predictor \(the SAVP stand-in\)"):
+        ub.main(["--figure", "--goals", str(GOALS / "pyramid"), "--weights", str(ROOT / "results/o2p2_medium.pt")])
 
 
 def test_training_run_writes_its_files_resumes_and_exports(tmp_path, capsys):
     d = tmp_path / "data"
     data.generate(data.DataConfig(n=16, out=str(d), shard=16, workers=1, seed=1))
-    args = ["--tiny", "--data", str(d), "--out", str(tmp_path / "run"), "--heldout", "4", "--batch", "4",
+    args = ["--tiny", "--data", str(d), "--out", str(tmp_path / "run"), "--heldout", "4", "--train-batch", "4",
             "--vgg", "none", "--threads", "1", "--export", str(tmp_path / "w.pt")]
-    savp.main(args + ["--steps", "2"])
+    ub.main(args + ["--steps", "2"])
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.startswith("heldout mse_I1 ") and "  mse_I1_copyI0 " in last
     for f in ("ckpt.pt", "config.json", "metrics.json", "grid.png"):
         assert (tmp_path / "run" / f).exists(), f
-    savp.main(args + ["--steps", "3"])
+    ub.main(args + ["--steps", "3"])
     assert "resuming" in capsys.readouterr().out and torch.load(tmp_path / "run/ckpt.pt")["step"] == 3
-    m = savp.load_predictor(tmp_path / "w.pt")
+    m = ub.load_predictor(tmp_path / "w.pt")
     assert next(m.parameters()).dtype == torch.float32 and tuple(m(torch.rand(1, 3, 64, 64)).shape) == (1, 3, 64, 64)
     assert torch.load(tmp_path / "w.pt")["model"]["head.weight"].dtype == torch.float16
     with pytest.raises(UserError, match="was trained with"):
-        savp.main(args + ["--steps", "4", "--width", "16"])
+        ub.main(args + ["--steps", "4", "--width", "16"])

@@ -1,29 +1,33 @@
-"""experiments/savp.py -- Table 1's black-box column: an object-agnostic pixel predictor planned with
-the same Algorithm 1 and CEM (O2P2, Janner et al. ICLR 2019, Sec. 4.2, the SAVP row of Table 1).
+"""experiments/unet_baseline.py -- Table 1's black-box column, with a deterministic U-Net standing in
+for SAVP: an object-agnostic pixel predictor planned with the same Algorithm 1 and CEM as ours
+(O2P2, Janner et al. ICLR 2019, Sec. 4.2, the SAVP row of Table 1).
 
-    python -m experiments.savp --tiny                              # on data/tiny (python data.py --tiny), 1 min -> runs/savp_tiny/
-    python -m experiments.savp --export results/savp_unet.pt       # the shipped stand-in: 55 min on 2 cores -> runs/savp/
-    python -m experiments.savp --table --goals goals --limit 10    # its Table 1 column -> runs/savp/table1_savp.md
-    python -m experiments.savp --figure --goals goals              # goal | predicted | MuJoCo -> runs/savp/fig_savp.png
+    python -m experiments.unet_baseline --tiny                         # on data/tiny (python data.py --tiny), 1 min -> runs/savp_tiny/
+    python -m experiments.unet_baseline --export results/savp_unet.pt  # the shipped stand-in: 55 min on 2 cores -> runs/savp/
+    python -m experiments.unet_baseline --table --goals goals --limit 10   # its Table 1 column -> runs/savp/table1_savp.md
+    python -m experiments.unet_baseline --figure --goals goals         # goal | predicted | MuJoCo -> runs/savp/fig_savp.png
 
 The paper's question 2 is whether the object factorisation helps against "an object-agnostic black-box
 video prediction model", SAVP (Lee et al. 2018), which builds 24% of Table 1's towers against 76% for
 O2P2.  SAVP is stochastic and adversarially trained.  The stand-in here is not SAVP: it is a small
-deterministic U-Net f_pixels trained on the same (I0, I1) pairs with train.py's image losses; it sees no
-segments, masks or objects (README, "Differences from the paper"):
+deterministic U-Net f_pixels trained on the same (I0, I1) pairs with train.py's image losses, schedule
+and checkpoints; it sees no segments, masks or objects (README, "Differences from the paper"):
 
     I1_hat = f_pixels(I0)                            I0 already shows the held block where it is released
     L      = L2(I1_hat, I1) + L_VGG(I1_hat, I1)      train.image_losses, as L_physics of Sec. 2.4
 
 Planning (Sec. 4.2: "the cost function of samples is evaluated directly on pixels; the sampling-based
-planning routine is otherwise the same") runs plan.algorithm1 with the same search and budget as ours:
+planning routine is otherwise the same") runs plan.algorithm1 with plan.py's search, budget and flags:
 
-    line 6      I0_m = the current scene image with a_m's block pasted in at its pose (plan.ActionRenderer)
+    line 6      I0_m = the current scene image with a_m's block pasted in at its pose (observe.SegmentRenderer)
     lines 3, 7  nothing to concatenate: the placed blocks are already in I0_m
     line 8      f_percept = the pixels themselves
     lines 9-10  f_physics = f_pixels: I1_hat_m = f_pixels(I0_m)
     lines 11-12 d_m = ||I1_hat_m - I_goal||_2 (S_goal is N copies of the goal image, one used up per step)
     line 15     the same MuJoCo drop and the same scoring as ours (plan.Episode.execute, plan.score_build)
+
+Its Table 1 column keeps the paper's name, savp (experiments/table1.py --table-methods savp), and so
+do its run folders and its shipped weights, results/savp_unet.pt.
 
 Letters in shape comments: B images in a batch, M action samples, N goal blocks, C channels, H = W = 64.
 """
@@ -32,7 +36,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +44,7 @@ import torch
 from torch import nn
 
 import data
+import observe
 import plan
 import train
 from data import UserError
@@ -48,103 +53,78 @@ from perceive import images
 
 MODES = ("train", "table", "figure")
 MODE_FLAGS = {"--train": "train", "--table": "table", "--figure": "figure"}
-MODEL_FIELDS = ("width", "levels")  # what a checkpoint must match
 KIND = "savp-unet"  # marks our checkpoints, so that an O2P2 checkpoint is refused by name
-TRAIN_COMMAND = "python -m experiments.savp --export results/savp_unet.pt"  # trains the weights --weights loads
+TRAIN_COMMAND = "python -m experiments.unet_baseline --export results/savp_unet.pt"  # trains the weights --weights loads
 PAPER_SAVP = 24  # Table 1 of the paper, %
-PLAN_FIELDS = ("goals", "limit", "first", "iters", "samples", "elite_frac", "search", "restarts", "action_range",
-               "shape_floor", "settle_steps", "threshold", "seed", "device", "threads")  # shared with plan.PlanConfig
+TRAIN_FIELDS = ("data", "out", "heldout", "steps", "minutes", "warmup", "eval_every", "vgg", "vgg_batch", "export",
+                "precision", "seed", "device", "threads")  # ours that train.TrainConfig also has (train_config)
 
 
 @dataclass
-class SavpConfig:
-    """Train the black-box pixel predictor, or plan with it (Table 1's savp column, its figure)."""
+class UNetBaselineConfig(plan.PlanConfig):
+    """Train the U-Net stand-in for SAVP, or plan with it (plan.py's flags and these)."""
     mode: str = "train"
     "train | table (its Table 1 column) | figure (goal | predicted | MuJoCo); --train etc. are short for it"
-    data: str = "data/train"
-    "dataset folder made by data.py (the pairs O2P2 trains on)"
+    weights: str = "results/savp_unet.pt"
+    "predictor weights to plan with (an --export file or a run's ckpt.pt)"
+    goals: str = "goals"
+    "a goal set or a folder of sets (plan.py's --goals); --table and --figure use the six tower sets found there"
+    table_sets: str = ""
+    "sets for --table and --figure, comma-separated names (empty = the six tower sets of Table 1)"
+    figure_goals: int = 1
+    "--figure: rows per set (its goals from --first on), one first action each"
     out: str = "runs/savp"
     "run folder: ckpt.pt, config.json, metrics.json, grid.png; --table writes table/ and table1_savp.md, --figure fig_savp.png"
+    precision: str = "auto"
+    "bf16 (autocast), fp32, or auto (bf16 where the hardware has fast bf16), as train.py: the predictor's, training and planning"
+    data: str = "data/train"
+    "dataset folder made by data.py (the pairs O2P2 trains on)"
     heldout: int = 500
     "last pairs of the dataset kept out of training for evaluation (as train.py)"
     width: int = 16
     "U-Net channels are {1, 2, 4, 8} x this at 64, 32, 16, 8 pixels"
     levels: int = 4
     "U-Net resolutions (64 down to 64 / 2^(levels-1))"
-    batch: int = 32
-    "pairs per step"
-    lr: float = 1e-3
-    "peak Adam learning rate"
-    warmup: int = 200
-    "steps of linear warmup to --lr"
-    lr_floor: float = 0.05
-    "cosine decay ends at lr_floor x --lr (train.lr_at)"
-    clip: float = 1.0
-    "max gradient norm; 0 = no clipping"
-    precision: str = "auto"
-    "bf16 (autocast), fp32, or auto (bf16 where the hardware has fast bf16), as train.py; for training and for planning's predictor"
+    train_batch: int = 32
+    "pairs per training step (train.py's --batch; --batch is plan.py's, images per predictor call while planning)"
     steps: int = 100000
     "training steps (stops earlier at --minutes)"
     minutes: float = 55.0
-    "wall-clock budget of the training (steps and evaluations), resumes included; it also sets the lr schedule"
-    vgg: str = "auto"
-    "VGG16 weights for L_VGG: a file, 'download', 'none' (L2 only) or 'auto' (train.load_vgg)"
-    vgg_weight: float = 0.1
-    "weight w_VGG of the normalised L_VGG beside L2 (train.py's)"
-    vgg_batch: int = 8
-    "pairs per step that L_VGG is computed on; 0 = all"
-    save_every: float = 120.0
-    "seconds between checkpoints"
+    "wall-clock budget of the training (steps and evaluations), resumes included; it also sets the lr schedule (train.lr_at)"
+    warmup: int = 200
+    "steps of linear warmup to train.py's peak lr"
     eval_every: int = 500
     "steps between held-out evaluations"
+    vgg: str = "auto"
+    "VGG16 weights for L_VGG: a file, 'download', 'none' (L2 only) or 'auto' (train.load_vgg)"
+    vgg_batch: int = 8
+    "pairs per step that L_VGG is computed on; 0 = all"
     export: str = ""
     "also write float16 weights here at the end (e.g. results/savp_unet.pt, what --weights loads)"
-    weights: str = "results/savp_unet.pt"
-    "predictor weights to plan with (an --export file or a run's ckpt.pt)"
-    goals: str = "goals"
-    "a goal set or a folder of sets (plan.py's --goals); --table uses the six tower sets found there"
-    table_sets: str = ""
-    "sets for --table, comma-separated names (empty = the six tower sets of Table 1)"
-    limit: int = 0
-    "build at most this many goals per set (0 = all)"
-    first: int = 0
-    "skip the first this many goals of each set (plan.py's --first)"
-    figure_goals: int = 1
-    "--figure: rows per set (its goals from --first on), one first action each"
-    iters: int = 3
-    "CEM iterations per action (plan.py's --iters; paper 5)"
-    samples: int = 300
-    "M, action samples per CEM iteration (plan.py's --samples; paper 1000)"
-    elite_frac: float = 0.1
-    "fraction of the samples the next iteration's distribution is fitted to"
-    search: str = "cem"
-    "lines 4-5, plan.py's --search: cem | per-goal | restarts (per-goal is one CEM: every goal copy is the same image)"
-    restarts: int = 2
-    "independent CEMs of --search restarts"
-    action_range: str = "train"
-    "the box actions are drawn from, plan.py's --action-range: train | goals"
-    shape_floor: float = 0.02
-    "CEM: no shape's probability drops below this"
-    settle_steps: int = 1000
-    "physics steps after a release (as plan.py)"
-    threshold: float = 0.2
-    "a build succeeds when every shape matches and the largest matched error is below this"
-    plan_batch: int = 500
-    "images per predictor call while planning"
-    seed: int = 0
-    "seeds python, numpy and torch; goal j of a set is planned with numpy Generator([seed, j]) as in plan.py"
-    device: str = "cpu"
-    "cpu or cuda"
-    threads: int = 2
-    "torch CPU threads"
 
 
 PRESETS = {
-    "tiny": dict(data="data/tiny", out="runs/savp_tiny", heldout=64, width=8, batch=16, steps=2000, minutes=1.0,
+    "tiny": dict(data="data/tiny", out="runs/savp_tiny", heldout=64, width=8, train_batch=16, steps=2000, minutes=1.0,
                  warmup=20, eval_every=200, vgg_batch=2, weights="runs/savp_tiny/ckpt.pt",
                  iters=2, samples=100, limit=2),
-    "paper": dict(iters=5, samples=1000, elite_frac=0.1),  # the paper's CEM for planning
+    "paper": dict(iters=5, samples=1000, elite_frac=0.1),  # the paper's CEM for planning (plan.py's --paper)
 }
+
+
+def train_config(cfg: UNetBaselineConfig) -> train.TrainConfig:
+    """train.py's settings for training f_pixels: ours where we have them (TRAIN_FIELDS, --train-batch),
+    train.TrainConfig's defaults for the rest (peak lr 1e-3, lr_floor, clip, vgg_weight, save_every).
+
+    >>> t = train_config(UNetBaselineConfig(train_batch=16)); t.batch, t.lr, t.out, t.steps
+    (16, 0.001, 'runs/savp', 100000)
+    """
+    return train.TrainConfig(**{k: getattr(cfg, k) for k in TRAIN_FIELDS}, batch=cfg.train_batch)
+
+
+def plan_config(cfg: UNetBaselineConfig, out: str) -> plan.PlanConfig:
+    """plan.py's own config: its flags as given here, OUT as given.  Our --precision is the
+    predictor's, so plan.py's (O2P2's f_percept, unused here) stays fp32."""
+    return plan.PlanConfig(**{**{f.name: getattr(cfg, f.name) for f in fields(plan.PlanConfig)}, "out": out, "precision": "fp32"})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -208,25 +188,19 @@ def model_config(m: UNet) -> dict:
     return dict(width=m.width, levels=m.levels)
 
 
-def save(path, model: UNet, **state) -> None:
-    """Atomic torch file with the weights, their sizes and ``state`` (opt, step, seconds ...)."""
-    ck = dict(kind=KIND, model=model.state_dict(), model_config=model_config(model), **state)
-    data.atomic_write(path, lambda p: torch.save(ck, p))
-
-
 def read(path) -> dict:
     """A checkpoint or export of this file, or one clear line naming the command that trains one."""
     path = Path(path)
     if not path.exists():
         raise UserError(f"no trained pixel predictor at {path}: train it with `{TRAIN_COMMAND}` "
-                        f"(55 min on 2 cores), or `python -m experiments.savp --tiny` for a quick one (runs/savp_tiny/ckpt.pt)")
+                        f"(55 min on 2 cores), or `python -m experiments.unet_baseline --tiny` for a quick one (runs/savp_tiny/ckpt.pt)")
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise UserError(f"{path} is not a torch file ({type(e).__name__}): train the predictor with `{TRAIN_COMMAND}`")
     if not isinstance(ck, dict) or ck.get("kind") != KIND:
         what = "an O2P2 checkpoint" if isinstance(ck, dict) and "model_config" in ck else "not a pixel predictor"
-        raise UserError(f"{path} is {what}, not the savp pixel predictor: train one with `{TRAIN_COMMAND}`")
+        raise UserError(f"{path} is {what}, not the U-Net pixel predictor (the SAVP stand-in): train one with `{TRAIN_COMMAND}`")
     return ck
 
 
@@ -239,18 +213,18 @@ def load_predictor(path, device: str = "cpu") -> UNet:
 
 
 # ----------------------------------------------------------------------------------------------
-# Training, with train.py's losses and schedule
+# Training, with train.py's losses, schedule, resume and checkpoints
 # ----------------------------------------------------------------------------------------------
-def train_step(model: UNet, opt, I0, I1, vgg, sigma2: float, cfg: SavpConfig, device, precision: str) -> dict:
+def train_step(model: UNet, opt, I0, I1, vgg, sigma2: float, tcfg: train.TrainConfig, device, precision: str) -> dict:
     """One step: L = L2(f_pixels(I0), I1) + L_VGG(f_pixels(I0), I1) (fp32 losses), clipping, Adam."""
     with train.autocast(device, precision):
         I1_hat = model(I0)  # (B, 3, 64, 64)
-        l2, l_vgg = train.image_losses(I1_hat, I1, vgg, cfg.vgg_weight, sigma2, cfg.vgg_batch)
+        l2, l_vgg = train.image_losses(I1_hat, I1, vgg, tcfg.vgg_weight, sigma2, tcfg.vgg_batch)
     loss = l2 + l_vgg
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    if cfg.clip > 0:
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+    if tcfg.clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.clip)
     opt.step()
     return dict(loss=loss.item(), l2=l2.item(), l_vgg=l_vgg.item())
 
@@ -282,19 +256,18 @@ def prediction_grid(model: UNet, I0: np.ndarray, I1: np.ndarray) -> np.ndarray:
     return data.image_grid([[I0[i], train.to_uint8(pred[i]), I1[i]] for i in range(len(I0))])
 
 
-def train_predictor(cfg: SavpConfig) -> dict:
-    """Train f_pixels on --data; resumes from OUT/ckpt.pt.  Prints train.py's held-out line last."""
-    if min(cfg.steps, cfg.batch, cfg.heldout, cfg.eval_every) <= 0 or cfg.lr <= 0:
-        raise UserError("--steps, --batch, --heldout, --lr and --eval-every must be positive")
-    device, precision = train.setup(cfg)  # device, threads and precision as train.py chooses them
+def train_predictor(cfg: UNetBaselineConfig) -> dict:
+    """Train f_pixels on --data as train.py trains O2P2 (train_config); resumes from OUT/ckpt.pt.
+    Prints train.py's held-out line last."""
+    tcfg = train_config(cfg)
+    if min(tcfg.steps, tcfg.batch, tcfg.heldout, tcfg.eval_every) <= 0:
+        raise UserError("--steps, --train-batch, --heldout and --eval-every must be positive")
+    device, precision = train.setup(tcfg)  # device, threads and precision as train.py chooses them
     rng = data.seed_everything(cfg.seed)
     out = Path(cfg.out)
     ckpt_path = out / "ckpt.pt"
     vgg = train.load_vgg(cfg.vgg)
-    if vgg is None:
-        print(f"no VGG weights (--vgg {cfg.vgg}): training on L2 alone, without the perceptual loss")
-    else:
-        vgg = vgg.to(device)
+    vgg = vgg.to(device) if vgg is not None else None
     d = data.load_dataset(cfg.data)
     I0, I1, n = d["I0"], d["I1"], len(d["I0"])  # uint8 (P, 64, 64, 3); segments and masks are not used
     if n <= cfg.heldout:
@@ -302,17 +275,9 @@ def train_predictor(cfg: SavpConfig) -> dict:
     train_idx, held_idx = np.arange(n - cfg.heldout), np.arange(n - cfg.heldout, n)
 
     model = UNet(cfg.width, cfg.levels).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
     st = dict(step=0, seconds=0.0, history=[], evals=[])
-    if ckpt_path.exists():
-        ck = read(ckpt_path)
-        if ck["model_config"] != model_config(model):
-            raise UserError(f"{ckpt_path} was trained with {ck['model_config']}, not {model_config(model)}: "
-                            f"use another --out, or delete {ckpt_path} to start afresh")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["opt"])
-        st = {k: ck.get(k, v) for k, v in st.items()}
-        st["sigma2"] = ck["sigma2"]
+    if train.resume(ckpt_path, model, opt, model_config(model), st, device) is not None:
         rng = np.random.default_rng([cfg.seed, st["step"]])  # a resumed run draws new batches
         print(f"resuming {ckpt_path} at step {st['step']} ({data.fmt_time(st['seconds'])} trained)")
     else:
@@ -322,9 +287,10 @@ def train_predictor(cfg: SavpConfig) -> dict:
     print(f"training f_pixels on {len(train_idx)} pairs ({len(held_idx)} held out), {n_params:,} parameters, "
           f"device {device}, threads {cfg.threads}, VGG " + (f"relu2_2, sigma2 {st['sigma2']:.4g}" if vgg is not None else "off"))
 
-    budget = cfg.minutes * 60 if cfg.minutes > 0 else math.inf
-    prog = data.Progress(cfg.steps, start=st["step"], unit="steps", every=5.0, budget_s=budget - st["seconds"])
-    checkpoint = lambda: save(ckpt_path, model, opt=opt.state_dict(), config=asdict(cfg), **st)
+    budget = tcfg.minutes * 60 if tcfg.minutes > 0 else math.inf
+    prog = data.Progress(tcfg.steps, start=st["step"], unit="steps", every=5.0, budget_s=budget - st["seconds"])
+    ours = dict(kind=KIND, model_config=model_config(model), config=asdict(cfg))  # in place of O2P2's entries
+    checkpoint = lambda: train.save_checkpoint(ckpt_path, model, opt, tcfg, **ours, **st)
     t_saved, avg = time.time(), {}
 
     def held_out_eval() -> dict:
@@ -335,12 +301,12 @@ def train_predictor(cfg: SavpConfig) -> dict:
         print(f"eval step {st['step']}  " + train.report(m))
         return m
 
-    while st["step"] < cfg.steps and st["seconds"] < budget:
+    while st["step"] < tcfg.steps and st["seconds"] < budget:  # train.train's loop, on whole images
         t0 = time.time()
         for group in opt.param_groups:
-            group["lr"] = train.lr_at(cfg, st["step"], st["seconds"])
-        idx = rng.choice(train_idx, cfg.batch)
-        res = train_step(model, opt, images(I0[idx]).to(device), images(I1[idx]).to(device), vgg, st["sigma2"], cfg,
+            group["lr"] = train.lr_at(tcfg, st["step"], st["seconds"])
+        idx = rng.choice(train_idx, tcfg.batch)
+        res = train_step(model, opt, images(I0[idx]).to(device), images(I1[idx]).to(device), vgg, st["sigma2"], tcfg,
                          device, precision)
         if not math.isfinite(res["loss"]):
             raise UserError(f"the loss became {res['loss']} at step {st['step']}: try a lower --lr or --clip")
@@ -350,10 +316,10 @@ def train_predictor(cfg: SavpConfig) -> dict:
         if st["step"] % 25 == 0:
             st["history"].append(dict(step=st["step"], **{k: round(v, 6) for k, v in avg.items()}))
         st["seconds"] += time.time() - t0
-        if st["step"] % cfg.eval_every == 0:
+        if st["step"] % tcfg.eval_every == 0:
             held_out_eval()
         prog.update(st["step"], **avg)
-        if time.time() - t_saved > cfg.save_every:
+        if time.time() - t_saved > tcfg.save_every:
             checkpoint()
             t_saved = time.time()
     final = st["evals"][-1] if st["evals"] and st["evals"][-1]["step"] == st["step"] else None
@@ -364,7 +330,7 @@ def train_predictor(cfg: SavpConfig) -> dict:
                                                evals=st["evals"], history=st["history"]))
     data.write_png(out / "grid.png", prediction_grid(model, I0[held_idx[:6]], I1[held_idx[:6]]))
     if cfg.export:
-        save(cfg.export, model.half())
+        train.save_checkpoint(cfg.export, model.half(), None, tcfg, **ours)
         model.float()
         print(f"exported the weights as float16 to {cfg.export}")
     print(f"trained to step {st['step']} in {data.fmt_time(st['seconds'])} ({precision}, {cfg.threads} threads)")
@@ -413,7 +379,7 @@ class PixelEpisode(plan.Episode):
         return self.world.render()
 
     def S_goal(self) -> torch.Tensor:
-        img, _ = plan.goal_views(self.goal, self.cfg)
+        img, _ = plan.goal_views(self.goal)
         return images(img)[None].expand(len(self.goal["blocks"]), -1, -1, -1)  # N copies of I_goal   (N, 3, 64, 64)
 
     def segment_placed(self) -> torch.Tensor:
@@ -426,7 +392,7 @@ class PixelEpisode(plan.Episode):
         """Line 6: I0_m for each action, (M, 3, 64, 64)."""
         scene = self.scene()
         with plan.TIMERS("render", len(actions)):
-            seg, mask = self.renderer.segments([plan.action_block(a) for a in actions])  # line 6, batched
+            seg, mask = self.renderer.segments([observe.action_block(a) for a in actions])  # line 6, batched
             I0_m = [compose(scene, s, m) for s, m in zip(seg, mask)]
         return images(np.stack(I0_m))
 
@@ -435,20 +401,15 @@ class PixelEpisode(plan.Episode):
         return self.learned(O_m[:, 0].view(-1, 3, data.IMG, data.IMG)).flatten(1)
 
 
-def plan_config(cfg: SavpConfig, out: str) -> plan.PlanConfig:
-    """plan.py's config with our search and budget flags (the action ranges are plan.py's defaults)."""
-    return replace(plan.PlanConfig(), out=out, **{k: getattr(cfg, k) for k in PLAN_FIELDS})
-
-
-def setup_planning(cfg: SavpConfig) -> Pixels:
+def setup_planning(cfg: UNetBaselineConfig) -> Pixels:
     """The trained predictor (or the error that names its training command), before anything slow."""
     torch.set_num_threads(cfg.threads)
     data.seed_everything(cfg.seed)
     model = load_predictor(cfg.weights, cfg.device)
-    return Pixels(model, cfg.device, cfg.plan_batch, train.choose_precision(cfg.precision, torch.device(cfg.device)))
+    return Pixels(model, cfg.device, cfg.batch, train.choose_precision(cfg.precision, torch.device(cfg.device)))
 
 
-def table_column(cfg: SavpConfig) -> dict:
+def table_column(cfg: UNetBaselineConfig) -> dict:
     """Table 1's savp column: every goal of the tower sets built by Algorithm 1 on pixels, scored by
     plan.score_build.  Prints one line per set as plan.py's Table 1 does; writes OUT/table/SET/ID.json,
     OUT/table/SET.png, OUT/table/summary.json and OUT/table1_savp.md."""
@@ -458,7 +419,7 @@ def table_column(cfg: SavpConfig) -> dict:
     pcfg = plan_config(cfg, str(out))
     goals = {s: data.load_goals(s)[cfg.first: cfg.first + cfg.limit if cfg.limit else None] for s in sets}
     prog = data.Progress(sum(len(g["blocks"]) for gs in goals.values() for g in gs), unit="actions", every=5.0, name="plan")
-    renderer, results, done, rows = plan.ActionRenderer(), [], 0, []
+    renderer, results, done, rows = observe.SegmentRenderer(), [], 0, []
     plan.TIMERS.clear()
     for s in sets:
         res, done = plan.build_set(s, goals[s], "savp", pcfg, predictor, renderer, out, prog, done, episode=PixelEpisode)
@@ -473,14 +434,14 @@ def table_column(cfg: SavpConfig) -> dict:
     sec = sum(r["seconds"] for r in results) / max(n_actions, 1)
     summary = dict(method="savp", weights=cfg.weights, goals=cfg.goals, accuracy=n_ok / max(n, 1), n_success=n_ok, n=n,
                    seconds_per_action=sec, search=dict(kind=cfg.search, iters=cfg.iters, samples=cfg.samples,
-                                                       elite_frac=cfg.elite_frac, action_range=cfg.action_range),
+                                                       elite_frac=cfg.elite_frac),
                    time_share={k: round(v, 3) for k, v in plan.TIMERS.items()},
                    accuracy_vs_threshold=plan.accuracy_curve(results),
                    per_set={name: [r["success"] for r in results if r["set"] == name] for name, *_ in rows},
                    config=asdict(cfg))
     data.write_json(out / "summary.json", summary)
-    label = (f"this code (U-Net stand-in {cfg.weights}, --search {cfg.search} {cfg.iters}x{cfg.samples}, --action-range "
-             f"{cfg.action_range}, {'all' if not cfg.limit else cfg.limit} goals/set from goal {cfg.first} of "
+    label = (f"this code (U-Net stand-in {cfg.weights}, --search {cfg.search} {cfg.iters}x{cfg.samples}, "
+             f"{'all' if not cfg.limit else cfg.limit} goals/set from goal {cfg.first} of "
              f"{', '.join(name for name, *_ in rows)})")
     lines = ["| | SAVP (stand-in: deterministic U-Net) |", "|---|---|", f"| paper | {PAPER_SAVP} |",
              f"| {label} | {100 * n_ok / max(n, 1):.0f} ({n_ok}/{n}) |", "",
@@ -503,17 +464,17 @@ def first_action(ep: PixelEpisode, predictor: Pixels) -> dict:
     scene = ep.scene()  # before the action
     step = plan.algorithm1(ep.S_goal()[:1], ep.percept, ep.physics_new, ep.observe, ep.segment_placed, ep.execute,
                            ep.search)[0]
-    I0 = compose(scene, *ep.renderer.segment(plan.action_block(step["action"])))
+    I0 = compose(scene, *ep.renderer.segment(observe.action_block(step["action"])))
     pred = train.to_uint8(predictor(images(I0)[None])[0])
-    return dict(goal=plan.goal_views(ep.goal, ep.cfg)[0], predicted=pred, mujoco=ep.scene(), step=step)
+    return dict(goal=plan.goal_views(ep.goal)[0], predicted=pred, mujoco=ep.scene(), step=step)
 
 
-def figure(cfg: SavpConfig) -> Path:
+def figure(cfg: UNetBaselineConfig) -> Path:
     """Rows: goal | what the black box predicts for its chosen first action | what MuJoCo did
     (green frame: the block landed within --threshold of a goal block of its shape)."""
     predictor = setup_planning(cfg)
     pcfg = plan_config(cfg, cfg.out)
-    renderer, rows = plan.ActionRenderer(), []
+    renderer, rows = observe.SegmentRenderer(), []
     for s in tower_sets(cfg.goals, cfg.table_sets):
         for j, goal in enumerate(data.load_goals(s)[cfg.first: cfg.first + cfg.figure_goals]):
             rng = np.random.default_rng([cfg.seed, cfg.first + j])  # as plan.build_set plans this goal
@@ -533,24 +494,24 @@ def figure(cfg: SavpConfig) -> Path:
 # ==============================================================================================
 # Not part of the paper: the command line
 # ==============================================================================================
-def check_config(cfg: SavpConfig) -> None:
+def check_config(cfg: UNetBaselineConfig) -> None:
     if cfg.mode not in MODES:
         raise UserError(f"--mode must be one of {', '.join(MODES)}, not {cfg.mode!r}")
     if cfg.mode != "train":
         plan.check_config(plan_config(cfg, cfg.out))  # plan.py's checks of the shared flags
-        if cfg.figure_goals < 1 or cfg.plan_batch < 1:
-            raise UserError("--figure-goals and --plan-batch must be positive")
+        if cfg.figure_goals < 1:
+            raise UserError("--figure-goals must be positive")
 
 
-def parse(argv=None) -> SavpConfig:
-    """The command line as a checked SavpConfig; --train, --table and --figure are short for --mode NAME.
+def parse(argv=None) -> UNetBaselineConfig:
+    """The command line as a checked UNetBaselineConfig; --train, --table and --figure are short for --mode NAME.
 
     >>> c = parse(["--table", "--paper"]); c.mode, c.iters, c.samples
     ('table', 5, 1000)
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     argv = [x for a in argv for x in (["--mode", MODE_FLAGS[a]] if a in MODE_FLAGS else [a])]
-    cfg = data.cli(SavpConfig, PRESETS, argv, description=__doc__.split("\n")[0])
+    cfg = data.cli(UNetBaselineConfig, PRESETS, argv, description=__doc__.split("\n")[0])
     check_config(cfg)
     return cfg
 

@@ -5,7 +5,7 @@
 The validation goals are goals 10-29 of the pyramid, stacked and three-shapes sets (60 goals);
 Table 1 uses goals 0-9 of those sets and all of bridge, double-bridge and spike, so choosing a model
 here leaves Table 1 for the final report.  Each checkpoint builds them with Ours (Algorithm 1,
-Sec. 2.5) with one CEM of 3 x 300 (``--action-range`` train by default), and one line is printed per checkpoint:
+Sec. 2.5) with one CEM of 3 x 300, and one line is printed per checkpoint:
 
     validation CKPT  seed s  built n/60  pyramid a/20  stacked b/20  three-shapes c/20  order-error builds k/60  s/action t
 
@@ -14,17 +14,20 @@ with seed 0 built 18 and 21 with seeds 1 and 2), so compare candidates over ``--
 ``validation CKPT  mean m/60 over seeds 0,1,2 (a/60, b/60, c/60)``.
 
 ``order-error builds`` counts builds with a step aimed at a goal block whose support no earlier step
-aimed at (experiments/closed_loop.py).  The lines are also appended to OUT/validation.jsonl.
+aimed at (experiments/closed_loop.py).  The lines are also appended to OUT/validation.jsonl.  The
+checkpoints are the positional arguments; each is read before anything is built, and a file that
+is not one is refused by name.
 """
 from __future__ import annotations
 
 import json
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import data
 import plan
+import train
 from experiments import closed_loop
 from experiments.common import parse_seeds
 
@@ -50,10 +53,6 @@ class ValidateConfig:
     "torch CPU threads"
     seeds: str = "0"
     "search seeds, comma-separated: goal j is planned with numpy Generator([seed, j]) once per seed, and a last line gives the mean"
-    action_range: str = "train"
-    "plan.py's --action-range, the same for every candidate"
-    extra_terms: bool = False
-    "plan.py's --extra-terms (Sec. 4.4's pixel terms in the cost, beyond Algorithm 1); its runs are named NAME_extra"
 
 
 def validation_goals(cfg: ValidateConfig) -> Path:
@@ -73,34 +72,50 @@ def validation_goals(cfg: ValidateConfig) -> Path:
 def validate(cfg: ValidateConfig, checkpoint: str, seed: int = 0) -> dict:
     c = Path(checkpoint)
     name = f"{c.parent.parent.name}_{c.stem}" if c.parent.name == "snapshots" else c.stem  # RUN_stepN_Mmin
-    out = Path(cfg.out) / (name + ("_extra" if cfg.extra_terms else "") + (f"_seed{seed}" if seed else ""))
+    out = Path(cfg.out) / (name + (f"_seed{seed}" if seed else ""))
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
-                   threads=cfg.threads, seed=seed, search="cem", action_range=cfg.action_range,
-                   extra_terms=cfg.extra_terms)  # fixed, so candidates compare
+                   threads=cfg.threads, seed=seed, search="cem")  # fixed, so candidates compare
     summary = plan.run(pcfg, quiet=True)
     s = closed_loop.shares(closed_loop.load_records(out))
     res = dict(checkpoint=checkpoint, built=summary["n_success"], n=summary["n"],
                per_set={k: sum(v) for k, v in summary["per_set"].items()},
                order_error_builds=s["builds_with_order_error"], first_error=s["first_error"],
-               seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], action_range=cfg.action_range,
-               extra_terms=cfg.extra_terms, seed=seed)
+               seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], seed=seed)
     print(f"validation {checkpoint}  seed {seed}  built {res['built']}/{res['n']}  "
           + "  ".join(f"{k} {res['per_set'].get(k, 0)}/{cfg.limit}" for k in SETS)
-          + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}"
-          + f"  range {cfg.action_range}" + ("  extra-terms" if cfg.extra_terms else ""),
+          + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}",
           flush=True)
     with open(Path(cfg.out) / "validation.jsonl", "a") as f:
         f.write(json.dumps(res) + "\n")
     return res
 
 
+def split_positional(argv: list[str]) -> tuple[list[str], list[str]]:
+    """(positional arguments, flags with their values) of a ValidateConfig command line.
+
+    >>> split_positional(["a.pt", "--limit", "2", "b", "--seeds=0,1"])
+    (['a.pt', 'b'], ['--limit', '2', '--seeds=0,1'])
+    """
+    takes_value = {"--" + f.name.replace("_", "-") for f in fields(ValidateConfig) if f.type not in (bool, "bool")}
+    pos, flags = [], []
+    argv = list(argv)
+    while argv:
+        a = argv.pop(0)
+        if not a.startswith("-"):
+            pos.append(a)
+        else:
+            flags += [a] + ([argv.pop(0)] if a in takes_value and argv else [])
+    return pos, flags
+
+
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    ckpts = [a for a in argv if not a.startswith("-") and a.endswith(".pt")]
-    cfg = data.cli(ValidateConfig, {}, [a for a in argv if a not in ckpts], description=__doc__.split("\n")[0])
+    ckpts, flags = split_positional(sys.argv[1:] if argv is None else argv)
+    cfg = data.cli(ValidateConfig, {}, flags, description=__doc__.split("\n")[0])
     if not ckpts:
-        raise data.UserError("name one or more checkpoints (.pt), e.g. results/o2p2_medium.pt")
+        raise data.UserError("name one or more checkpoints, e.g. python -m experiments.validate results/o2p2_medium.pt")
+    for c in ckpts:  # every candidate, before anything is built: "no checkpoint at ..." or "... is not an O2P2 checkpoint"
+        train.read_weights(c)
     seeds = parse_seeds(cfg.seeds)
     for c in ckpts:
         runs = [validate(cfg, c, s) for s in seeds]
