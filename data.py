@@ -71,9 +71,7 @@ if not os.environ.get("MUJOCO_GL"):  # must happen before `import mujoco`
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-# re-exported: the scripts still call data.cli, data.UserError, data.write_png, ... (they live in util.py)
-from util import (Progress, Timers, UserError, atomic_write, cli, field_docs, fmt_time,  # noqa: E402, F401
-                  image_grid, main_guard, png_bytes, read_png, seed_everything, write_json, write_png)
+from util import Progress, UserError, atomic_write, cli, image_grid, main_guard, read_png, write_json, write_png  # noqa: E402  (the shared toolbox, util.py)
 
 # The shapes.  "tetrahedron" is the data's name, kept because the goal json files use it; the
 # paper calls it "triangle" (accepted as an alias); and it is in fact a square pyramid, a 0.8 x 0.8

@@ -21,13 +21,15 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import data  # noqa: E402  (sets MUJOCO_GL before mujoco is imported)
+import util
 import mujoco  # noqa: E402
-from data import SHAPES, Block, UserError, World  # noqa: E402
+from data import SHAPES, Block, World  # noqa: E402
+from util import UserError
 from perceive import segments as to_segments  # noqa: E402  (the model's input form)
 
 A_SHAPE, A_X, A_Y, A_Z, A_YAW, A_RGB = 0, 1, 2, 3, 4, slice(5, 8)  # columns of an action (M, 8)
 A_XYZ = slice(A_X, A_Z + 1)
-TIMERS = data.Timers()  # where the seconds of a planned action go, line 6's among them (plan.TIMERS; printed by plan.run)
+TIMERS = util.Timers()  # where the seconds of a planned action go, line 6's among them (plan.TIMERS; printed by plan.run)
 
 
 def action_block(a: np.ndarray) -> Block:

@@ -34,8 +34,10 @@ import numpy as np
 import torch
 
 import data  # (sets MUJOCO_GL before mujoco is imported)
+import util
 import train
-from data import HALF, SHAPES, Block, UserError, World, scene_world
+from data import HALF, SHAPES, Block, World, scene_world
+from util import UserError
 from observe import (A_RGB, A_SHAPE, A_X, A_XYZ, A_Y, A_YAW, A_Z, TIMERS, SegmentProcess,  # noqa: F401  (line 6)
                      SegmentRenderer, action_block)
 from perceive import images, segments as to_segments  # the model's input forms
@@ -689,11 +691,11 @@ def build_set(set_dir: Path, goals: list[dict], method: str, cfg: PlanConfig, le
                  actions=[dict(shape=SHAPES[int(st["action"][A_SHAPE])], x=st["action"][A_X], y=st["action"][A_Y],
                                z=st["action"][A_Z], yaw=st["action"][A_YAW], rgb=st["action"][A_RGB].tolist(),
                                d=st["d"], goal_object=st["goal_object"]) for st in steps])
-        data.write_json(out / set_dir.name / f"{goal['id']}.json", r)
+        util.write_json(out / set_dir.name / f"{goal['id']}.json", r)
         results.append(r)
         pics.append(np.concatenate([goal_views(goal)[0], frame(built_img, s["success"])], 1))
     if pics:
-        data.write_png(out / f"{set_dir.name}.png", data.image_grid([pics[i:i + 4] for i in range(0, len(pics), 4)]))
+        util.write_png(out / f"{set_dir.name}.png", util.image_grid([pics[i:i + 4] for i in range(0, len(pics), 4)]))
     return results, done
 
 
@@ -713,7 +715,7 @@ def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary
     if cfg.search == "per-goal":  # the first step shares its samples over every goal object
         check_split("per-goal", cfg.oracle_samples if method in ORACLES else cfg.samples,
                     max((len(g["blocks"]) for gs in goals.values() for g in gs), default=1))
-    prog = data.Progress(sum(len(g["blocks"]) for gs in goals.values() for g in gs), unit="actions", every=5.0, name="plan")
+    prog = util.Progress(sum(len(g["blocks"]) for gs in goals.values() for g in gs), unit="actions", every=5.0, name="plan")
     TIMERS.clear()
     results, done = [], 0
     for s in sets:
@@ -732,7 +734,7 @@ def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary
                    time_share={k: round(v, 3) for k, v in TIMERS.items()}, accuracy_vs_threshold=curve,
                    per_set={s.name: [r["success"] for r in results if r["set"] == s.name] for s in sets},
                    config=asdict(cfg))
-    data.write_json(out / summary_name, summary)
+    util.write_json(out / summary_name, summary)
     if not quiet:
         print(f"seconds/action {sec:.2f} (mean over {n_actions} actions; --search {cfg.search}, {iters} x {samples} "
               f"samples; {TIMERS.share()})")
@@ -754,7 +756,7 @@ def parse(argv=None) -> PlanConfig:
     while argv:
         a = argv.pop(0)
         out += ["--goals", f"random:{argv.pop(0)}"] if a == "--random-goals" and argv else [a]
-    cfg = data.cli(PlanConfig, PRESETS, out, description=__doc__.split("\n")[0])
+    cfg = util.cli(PlanConfig, PRESETS, out, description=__doc__.split("\n")[0])
     check_config(cfg)
     return cfg
 
@@ -764,4 +766,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

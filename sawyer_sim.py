@@ -63,9 +63,11 @@ import numpy as np
 import torch
 
 import data
+import util
 import mujoco  # after data: data sets MUJOCO_GL
 import plan  # Algorithm 1, CEM, the metric, the learned model's calls
-from data import SHAPES, Block, UserError, World
+from data import SHAPES, Block, World
+from util import UserError
 from perceive import images
 from observe import A_RGB, A_SHAPE, A_XYZ, A_YAW  # the columns of an action (shape id, x, y, z, yaw, r, g, b)
 from observe import SegmentRenderer  # line 6 in the training world (--no-embedder)
@@ -285,7 +287,7 @@ class MaskIndex:
             M = np.concatenate([d["M0"].reshape(-1, data.IMG, data.IMG), d["M1"].reshape(-1, data.IMG, data.IMG)])
             M = M[M.sum((1, 2)) > 0]
             M = np.unique(np.packbits(M.reshape(len(M), -1), axis=1), axis=0)  # (P, 512) distinct masks
-            data.atomic_write(cache, lambda p: np.savez(open(p, "wb"), bits=M))
+            util.atomic_write(cache, lambda p: np.savez(open(p, "wb"), bits=M))
         self.bits = np.load(cache)["bits"]  # (P, 512) uint8
         full = np.unpackbits(self.bits, axis=1).reshape(-1, data.IMG, data.IMG)
         self.coarse = self._coarse(full)  # (P, 256)
@@ -393,7 +395,7 @@ def held_views(n_blocks: int = 16, positions: int = 100, seed: int = 0, cache: s
     rng = np.random.default_rng([seed, 5])
     w = SawyerWorld(1)
     imgs, masks, acts = [], [], []
-    prog = data.Progress(n_blocks * positions, unit="views", name="held views", every=10.0)
+    prog = util.Progress(n_blocks * positions, unit="views", name="held views", every=10.0)
     for k in range(n_blocks):
         shape = PICKABLE[k % 2]
         rgb = data.random_rgb(rng)
@@ -413,7 +415,7 @@ def held_views(n_blocks: int = 16, positions: int = 100, seed: int = 0, cache: s
             prog.update(k * positions + j + 1)
     w.close()
     out = dict(images=np.stack(imgs), masks=np.stack(masks), actions=np.array(acts, float))
-    data.atomic_write(path, lambda f: np.savez(open(f, "wb"), **out))
+    util.atomic_write(path, lambda f: np.savez(open(f, "wb"), **out))
     return out
 
 

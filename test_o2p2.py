@@ -12,11 +12,13 @@ import pytest
 import torch
 
 import data
+import util
 import observe
 import perceive
 import plan
 import train
-from data import Block, UserError, World
+from data import Block, World
+from util import UserError
 
 HERE = Path(__file__).resolve().parent
 
@@ -141,7 +143,7 @@ def test_generation_resumes_and_rejects_bad_input(tmp_path):
     assert rc == 0 and "growing" in log and "resuming: 4 of 6" in log, log
     assert (out / "shard_00000.npz").read_bytes() == first and len(data.load_dataset(out)["I0"]) == 6
     (out / "shard_00001.npz").write_bytes(b"not a zip")
-    with pytest.raises(data.UserError, match="corrupt shard"):
+    with pytest.raises(util.UserError, match="corrupt shard"):
         data.load_dataset(out)
 
 
@@ -191,10 +193,10 @@ def test_vgg_loader_accepts_torchvision_layout_and_rejects_others(tmp_path):
         vgg = train.load_vgg(str(p))
         assert tuple(vgg(torch.rand(1, 3, 64, 64)).shape) == (1, 128, 32, 32)  # relu2_2
     torch.testing.assert_close(train.load_vgg(str(good)).features[2].weight, vgg_state_dict()["2.weight"])
-    with pytest.raises(data.UserError, match="wrong shapes at"):
+    with pytest.raises(util.UserError, match="wrong shapes at"):
         train.load_vgg(str(bad))
     (tmp_path / "junk.pth").write_text("hello")
-    with pytest.raises(data.UserError, match="not a torch weights file"):
+    with pytest.raises(util.UserError, match="not a torch weights file"):
         train.load_vgg(str(tmp_path / "junk.pth"))
 
 
@@ -368,7 +370,7 @@ def test_train_py_tiny_runs_as_a_user_runs_it(tiny_data, tmp_path):
 
 def test_bench_runs_at_tiny_sizes(capsys):
     from experiments import bench_train
-    res = bench_train.bench(data.cli(bench_train.BenchConfig, bench_train.PRESETS, ["--tiny", "--precision", "fp32"]))
+    res = bench_train.bench(util.cli(bench_train.BenchConfig, bench_train.PRESETS, ["--tiny", "--precision", "fp32"]))
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.startswith("bench fp32 ") and " fast " in last and " speedup " in last and "matmul_bf16" in last, last
     assert res["precision"] == "fp32" and f"fast {res['fast']:.3f} s/step" in last
@@ -396,10 +398,10 @@ def test_train_bad_input_is_one_clear_line(tmp_path):
     (tmp_path / "v.pth").write_text("not weights")
     rc, log = run("train.py", "--data", str(tmp_path / "nothing"), "--vgg", str(tmp_path / "v.pth"))
     assert rc == 2 and "not a torch weights file" in log and "Traceback" not in log, log
-    with pytest.raises(data.UserError, match="no checkpoint at"):
+    with pytest.raises(util.UserError, match="no checkpoint at"):
         train.load_model(tmp_path / "missing.pt")
     (tmp_path / "bad.pt").write_bytes(b"junk")
-    with pytest.raises(data.UserError, match="not an O2P2 checkpoint"):
+    with pytest.raises(util.UserError, match="not an O2P2 checkpoint"):
         train.load_model(tmp_path / "bad.pt")
 
 
@@ -679,7 +681,7 @@ def test_missing_or_bad_checkpoint(tmp_path):
 
 def test_main_guard_prints_one_line(capsys):
     with pytest.raises(SystemExit) as e:
-        data.main_guard(lambda: plan.main(["--method", "magic"]))
+        util.main_guard(lambda: plan.main(["--method", "magic"]))
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: unknown method 'magic'") and "\n" not in err

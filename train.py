@@ -70,7 +70,8 @@ import torch
 from torch import nn
 
 import data
-from data import UserError
+import util
+from util import UserError
 from perceive import Perception, images, segments
 from physics import Physics
 from render import Renderer
@@ -248,7 +249,7 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.steps <= 0 or cfg.batch <= 0 or cfg.heldout <= 0 or cfg.lr <= 0 or cfg.eval_every <= 0:
         raise UserError("--steps, --batch, --heldout, --lr and --eval-every must be positive")
     device, precision = setup(cfg)
-    rng = data.seed_everything(cfg.seed)
+    rng = util.seed_everything(cfg.seed)
     out = Path(cfg.out)
     ckpt_path, best_path = out / "ckpt.pt", out / "best.pt"
 
@@ -272,7 +273,7 @@ def train(cfg: TrainConfig) -> dict:
     if ck is not None:
         rng = np.random.default_rng([cfg.seed, st["step"]])  # a resumed run draws new batches
         init = ck.get("config", {}).get("init", "")  # the run's own start
-        print(f"resuming {ckpt_path} at step {st['step']} ({data.fmt_time(st['seconds'])} trained; it started from "
+        print(f"resuming {ckpt_path} at step {st['step']} ({util.fmt_time(st['seconds'])} trained; it started from "
               f"{init or 'random weights'})" + (f"; --init {cfg.init} is ignored on resume" if cfg.init and cfg.init != init else ""))
         cfg = TrainConfig(**{**asdict(cfg), "init": init})  # config.json keeps the run's own start
     else:
@@ -280,13 +281,13 @@ def train(cfg: TrainConfig) -> dict:
             init_from(model, cfg, cfg.init)
             print(f"initialised from {cfg.init}, with a new optimiser")
         st["sigma2"] = vgg_scale(vgg, images(pairs.I1[train_idx[:64]]).to(device))  # sigma2 = mean(phi(I_ref)^2)
-    data.write_json(out / "config.json", asdict(cfg))
+    util.write_json(out / "config.json", asdict(cfg))
     n_params = sum(p.numel() for p in model.parameters())
     print(f"training on {len(train_idx)} pairs ({len(held_idx)} held out), {n_params:,} parameters, device {device}, "
           f"VGG " + (f"relu2_2, sigma2 {st['sigma2']:.4g}" if vgg is not None else "off"))
 
     budget = cfg.minutes * 60 if cfg.minutes > 0 else math.inf
-    prog = data.Progress(cfg.steps, start=st["step"], unit="steps", every=5.0, budget_s=budget - st["seconds"])
+    prog = util.Progress(cfg.steps, start=st["step"], unit="steps", every=5.0, budget_s=budget - st["seconds"])
     t_saved, avg, n_img = time.time(), {}, 0
     t_start = time.time()
     snap_dir = out / "snapshots"
@@ -347,16 +348,16 @@ def train(cfg: TrainConfig) -> dict:
         final = held_out_eval() if not st["evals"] or st["evals"][-1]["step"] != st["step"] else st["evals"][-1]
     checkpoint()
     speed = dict(images_per_s=n_img / max(dt, 1e-9), seconds_total=st["seconds"], steps=st["step"], precision=precision)
-    print(f"trained to step {st['step']} in {data.fmt_time(st['seconds'])} ({precision}): "
+    print(f"trained to step {st['step']} in {util.fmt_time(st['seconds'])} ({precision}): "
           f"{speed['images_per_s']:.1f} pairs/s since this start")
     best = torch.load(best_path, map_location=device, weights_only=True)
     model.load_state_dict(best["model"])
     metrics = {k: v for k, v in final.items() if k not in ("step", "seconds")}
-    data.write_json(out / "metrics.json", dict(heldout=metrics, best=best["metrics"], best_step=best["step"],
+    util.write_json(out / "metrics.json", dict(heldout=metrics, best=best["metrics"], best_step=best["step"],
                                                speed=speed, step=st["step"], evals=st["evals"]))
-    data.write_png(out / "grid.png", prediction_grid(model, pairs.batch(held_idx[:6], device)))
-    data.write_png(out / "loss.png", loss_figure(st["history"], st["evals"]))
-    data.write_png(out / "probe.png", probe_figure(st["evals"]))
+    util.write_png(out / "grid.png", prediction_grid(model, pairs.batch(held_idx[:6], device)))
+    util.write_png(out / "loss.png", loss_figure(st["history"], st["evals"]))
+    util.write_png(out / "probe.png", probe_figure(st["evals"]))
     export_weights(model, cfg, out / "model.pt")
     if cfg.export:
         export_weights(model, cfg, cfg.export)
@@ -606,7 +607,7 @@ def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, **state) -> None:
     U-Net with its own model_config and config)."""
     ck = {"model": model.state_dict(), "opt": opt.state_dict() if opt is not None else None,
           "model_config": model_config(cfg), "config": asdict(cfg), **state}
-    data.atomic_write(path, lambda p: torch.save(ck, p))
+    util.atomic_write(path, lambda p: torch.save(ck, p))
 
 
 def resume(path: Path, model, opt, want: dict, st: dict, device) -> dict | None:
@@ -628,7 +629,7 @@ def resume(path: Path, model, opt, want: dict, st: dict, device) -> dict | None:
 def export_weights(model: O2P2, cfg: TrainConfig, path) -> None:
     """Weights only, float16: the pretrained model plan.py loads."""
     state = dict(model={k: v.half() for k, v in model.state_dict().items()}, model_config=model_config(cfg))
-    data.atomic_write(path, lambda p: torch.save(state, p))
+    util.atomic_write(path, lambda p: torch.save(state, p))
 
 
 def read_weights(path, what: str = "checkpoint") -> dict:
@@ -698,7 +699,7 @@ def prediction_grid(model: O2P2, b: dict, n: int = 6) -> np.ndarray:
                to_uint8(out["I0_hat"][i])]  # the no-physics render of I1 is f_render(O) = I0_hat
         row += [heat_uint8(out["H1"][i, k]) for k in range(int(b["valid"][i].sum()))]
         rows.append(row)
-    return data.image_grid(rows)
+    return util.image_grid(rows)
 
 
 def line_plot(series: dict[str, tuple[list, list]], w: int = 480, h: int = 240, log: bool = True) -> np.ndarray:
@@ -748,7 +749,7 @@ def probe_figure(evals: list) -> np.ndarray:
 
 
 def main(argv=None):
-    cfg = data.cli(TrainConfig, PRESETS, argv, description=__doc__.split("\n")[0])
+    cfg = util.cli(TrainConfig, PRESETS, argv, description=__doc__.split("\n")[0])
     if cfg.probe:
         probe(cfg)
     else:
@@ -756,4 +757,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-import data
+import util
 import train
 
 
@@ -109,9 +109,9 @@ def main(argv=None) -> str:
     names = [v for v in a.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]
     if unknown or not names:
-        raise data.UserError(f"unknown variant(s) {unknown}: choose from {', '.join(VARIANTS)}")
+        raise util.UserError(f"unknown variant(s) {unknown}: choose from {', '.join(VARIANTS)}")
     if a.minutes <= 0 and not a.steps:
-        raise data.UserError("give a budget: --minutes > 0 or --steps > 0")
+        raise util.UserError("give a budget: --minutes > 0 or --steps > 0")
     rows = {}
     for name in names:
         cfg = config(name, a)
@@ -121,10 +121,10 @@ def main(argv=None) -> str:
         steps = json.loads((Path(cfg.out) / "metrics.json").read_text())["step"]
         rows[name] = dict(metrics=metrics, steps=steps)
     out = table(rows)
-    data.atomic_write(Path(a.out) / "table.md", lambda path: Path(path).write_text(out + "\n"))
+    util.atomic_write(Path(a.out) / "table.md", lambda path: Path(path).write_text(out + "\n"))
     print(f"\n{out}\n\nwrote {Path(a.out) / 'table.md'}; the questions are in assignments/README.md")
     return out
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

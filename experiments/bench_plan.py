@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 import data
+import util
 import plan
 import train
 from observe import SegmentProcess, SegmentRenderer
@@ -72,12 +73,12 @@ def bench(cfg: BenchPlanConfig) -> dict:
 
 
 def main(argv=None):
-    cfg = data.cli(BenchPlanConfig, plan.PRESETS, argv, description=__doc__.split("\n")[0])
+    cfg = util.cli(BenchPlanConfig, plan.PRESETS, argv, description=__doc__.split("\n")[0])
     plan.check_config(cfg)
     if not 1 <= cfg.actions:
-        raise data.UserError(f"--actions must be at least 1, got {cfg.actions}")
+        raise util.UserError(f"--actions must be at least 1, got {cfg.actions}")
     bench(replace(cfg, limit=1))
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

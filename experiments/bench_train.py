@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import torch
 
 import data
+import util
 import train
 
 
@@ -59,7 +60,7 @@ PRESETS = {"tiny": dict(steps=1, D=16, percept_width=2, physics_hidden=16, rende
 
 def bench(cfg: BenchConfig) -> dict:
     if cfg.steps <= 0 or cfg.batch <= 0:
-        raise data.UserError("--steps and --batch must be positive")
+        raise util.UserError("--steps and --batch must be positive")
     tcfg = train.TrainConfig(D=cfg.D, percept_width=cfg.percept_width, physics_hidden=cfg.physics_hidden,
                              render_width=cfg.render_width, batch=cfg.batch, vgg_batch=cfg.vgg_batch,
                              precision=cfg.precision, threads=cfg.threads, device=cfg.device, seed=cfg.seed)
@@ -98,8 +99,8 @@ def bench(cfg: BenchConfig) -> dict:
 
 
 def main(argv=None):
-    bench(data.cli(BenchConfig, PRESETS, argv, description=__doc__.split("\n")[0]))
+    bench(util.cli(BenchConfig, PRESETS, argv, description=__doc__.split("\n")[0]))
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-import data
+import util
 from data import HALF, Block
 
 LABELS = ("order", "shape", "placement", "colour", "other")
@@ -112,7 +112,7 @@ def load_records(folder) -> list[dict]:
     """Every SET/ID.json build record under a plan.py output folder."""
     paths = sorted(p for p in Path(folder).glob("*/*.json"))
     if not paths:
-        raise data.UserError(f"no build records (SET/ID.json) under {folder}: run `python plan.py --out {folder}` first")
+        raise util.UserError(f"no build records (SET/ID.json) under {folder}: run `python plan.py --out {folder}` first")
     return [json.loads(p.read_text()) for p in paths]
 
 
@@ -136,7 +136,7 @@ def teacher_forced_line(path) -> str:
     """experiments/diagnose.py's shares (a diagnose.json) as one line."""
     path = Path(path)
     if not path.exists():
-        raise data.UserError(f"no {path}: run `python -m experiments.diagnose --out {path.parent}` first")
+        raise util.UserError(f"no {path}: run `python -m experiments.diagnose --out {path.parent}` first")
     d = json.loads(path.read_text())
     b = d["blame"]
     return (f"teacher-forced --search {d.get('search', 'cem')} ({path}, {len(d['steps'])} steps): "
@@ -155,15 +155,15 @@ def main(argv=None):
     while "--diagnose" in argv:
         i = argv.index("--diagnose")
         if i + 1 >= len(argv):
-            raise data.UserError("--diagnose needs a path to a diagnose.json (experiments/diagnose.py's output)")
+            raise util.UserError("--diagnose needs a path to a diagnose.json (experiments/diagnose.py's output)")
         diag.append(argv.pop(i + 1))
         argv.pop(i)
     if not argv or any(a.startswith("-") for a in argv):
-        raise data.UserError("usage: python -m experiments.closed_loop RUN_DIR [RUN_DIR ...] [--diagnose DIAGNOSE_JSON] "
+        raise util.UserError("usage: python -m experiments.closed_loop RUN_DIR [RUN_DIR ...] [--diagnose DIAGNOSE_JSON] "
                              "(plan.py --out folders)")
     for text in report(argv, diag):
         print(text)
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

@@ -16,7 +16,7 @@ import torch
 
 import data
 import plan
-from data import UserError
+from util import UserError
 
 TABLE1_SETS = ("bridge", "double-bridge", "pyramid", "spike", "stacked", "three-shapes")  # not air-*, not sawyer
 

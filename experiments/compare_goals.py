@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-import data
-from data import SHAPES, World, goal_sets, image_grid, load_goals, write_png
+import util
+from data import SHAPES, World, goal_sets, load_goals
+from util import image_grid, write_png
 
 
 @dataclass
@@ -58,7 +59,7 @@ def compare_goals(folder, figure: str, shadows: bool = True) -> tuple[float, flo
     if figure:
         pairs = [np.concatenate(r, 1) for r in rows]
         write_png(figure, image_grid([pairs[i:i + 3] for i in range(0, len(pairs), 3)]))
-        data.write_json(Path(figure).with_suffix(".json"), dict(folder=str(folder), shadows=shadows, sets=per_set,
+        util.write_json(Path(figure).with_suffix(".json"), dict(folder=str(folder), shadows=shadows, sets=per_set,
                         goals=n, mask_iou=float(np.mean(ious)), pixel_mae=float(np.mean(maes))))
         print(f"wrote {figure} (original | ours)")
     print(f"goals {n}  mask_iou {np.mean(ious):.4f}  pixel_mae {np.mean(maes):.3f}")
@@ -66,9 +67,9 @@ def compare_goals(folder, figure: str, shadows: bool = True) -> tuple[float, flo
 
 
 def main(argv=None):
-    cfg = data.cli(CompareConfig, {}, argv, description=__doc__.split("\n")[0])
+    cfg = util.cli(CompareConfig, {}, argv, description=__doc__.split("\n")[0])
     compare_goals(cfg.goals, cfg.figure, cfg.shadows)
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 import data
+import util
 import plan
 import train
 from experiments import common
@@ -154,7 +155,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
         best_action_ok=sum(r["best_ok"] for r in rows) / n)
     scan = scan_summary(rows) if cfg.scan_x else None
     out = Path(cfg.out or "runs/plan/diagnose")
-    data.write_json(out / "diagnose.json", dict(blame=blame, search=cfg.search, steps=rows, config=asdict(cfg),
+    util.write_json(out / "diagnose.json", dict(blame=blame, search=cfg.search, steps=rows, config=asdict(cfg),
                                                 **({"scan_x": scan} if scan else {})))
     print(f"wrote {out / 'diagnose.json'}")
     for name, v in (scan or {}).items():
@@ -165,10 +166,10 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
 
 
 def main(argv=None):
-    cfg = data.cli(DiagnoseConfig, plan.PRESETS, argv, description=__doc__.split("\n")[0])
+    cfg = util.cli(DiagnoseConfig, plan.PRESETS, argv, description=__doc__.split("\n")[0])
     plan.check_config(cfg)
     diagnose(cfg)
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

@@ -20,9 +20,11 @@ import numpy as np
 import torch
 
 import data
+import util
 import plan
 import train
-from data import Block, UserError, World, scene_world
+from data import Block, World, scene_world
+from util import UserError
 from experiments import common
 from perceive import segments as to_segments
 from observe import SegmentRenderer
@@ -112,7 +114,7 @@ def figure_heatmaps(cfg: PlanConfig, model, goal: dict, renderer: SegmentRendere
         a[:, A_X] = np.tile(lo[0] + gx * (hi[0] - lo[0]), bins[1])
         a[:, A_Z] = np.repeat(lo[2] + gz * (hi[2] - lo[2]), bins[0])
         row.append(heatmap(a[:, A_X], a[:, A_Z], -cost(a), (lo[0], hi[0]), (lo[2], hi[2]), bins, mark=best[[A_X, A_Z]]))
-    return data.image_grid([row])
+    return util.image_grid([row])
 
 
 def figure_trajectory(cfg: PlanConfig, learned: Learned, goal: dict, renderer: SegmentRenderer) -> np.ndarray:
@@ -136,7 +138,7 @@ def figure_trajectory(cfg: PlanConfig, learned: Learned, goal: dict, renderer: S
     ep.run(on_step=show)
     s = score_build(goal["blocks"], ep.placed, cfg.threshold)
     rows[0].append(frame(rows[-1][-1], s["success"]))
-    return data.image_grid(rows)
+    return util.image_grid(rows)
 
 
 @torch.no_grad()
@@ -165,7 +167,7 @@ def figure_tallest(cfg: PlanConfig, learned: Learned, renderer: SegmentRenderer,
         placed = world.drop(placed, action_block(best), cfg.settle_steps)
         world.reset(placed)
         row.append(np.concatenate([pred, world.render()], 0))
-    return data.image_grid([row])
+    return util.image_grid([row])
 
 
 @torch.no_grad()
@@ -198,7 +200,7 @@ def figure_stabilise(cfg: PlanConfig, learned: Learned, renderer: SegmentRendere
         row.append(world.render())
     err = block_error(target, placed[-1])
     row[-1] = frame(row[-1], err < cfg.threshold and placed[-1].shape == target.shape)
-    return data.image_grid([row])
+    return util.image_grid([row])
 
 
 def occluded_goal(sets: dict) -> dict:
@@ -225,7 +227,7 @@ def figures(cfg: FiguresConfig) -> None:
     renderer = SegmentRenderer()
     goal = data.load_goals(sets["pyramid"])[0]
     out = Path(cfg.out)
-    data.write_json(out / "figures_config.json", asdict(cfg))
+    util.write_json(out / "figures_config.json", asdict(cfg))
     jobs = [("fig7_heatmaps.png", lambda: figure_heatmaps(cfg, model, goal, renderer)),
             ("fig6_trajectory.png", lambda: figure_trajectory(cfg, learned, goal, renderer)),
             ("fig8_occluded.png", lambda: figure_heatmaps(cfg, model, occluded_goal(sets), renderer)),
@@ -234,16 +236,16 @@ def figures(cfg: FiguresConfig) -> None:
     for name, fn in jobs:
         t = time.time()
         img = fn()
-        data.write_png(out / name, img.repeat(2, 0).repeat(2, 1))
+        util.write_png(out / name, img.repeat(2, 0).repeat(2, 1))
         print(f"wrote {out / name} ({time.time() - t:.0f}s)", flush=True)
     renderer.close()
 
 
 def main(argv=None):
-    cfg = data.cli(FiguresConfig, plan.PRESETS, argv, description=__doc__.split("\n")[0])
+    cfg = util.cli(FiguresConfig, plan.PRESETS, argv, description=__doc__.split("\n")[0])
     plan.check_config(cfg)
     figures(cfg)
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

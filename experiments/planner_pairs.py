@@ -32,18 +32,19 @@ training sampling:
 from __future__ import annotations
 
 import json
-import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 import data
+import util
 import plan
 import train
-from data import Block, UserError
+from data import Block
+from util import UserError
 from experiments.closed_loop import load_records, supports
 
 K_MAX = 10  # objects per stored scene: a 9-block goal's last step holds 8 placed + 1 held
@@ -242,8 +243,8 @@ def collect(cfg: CollectConfig) -> dict:
     if len(todo) < n_shards:
         print(f"resuming: {n_shards - len(todo)} of {n_shards} shards already in {out}")
     out.mkdir(parents=True, exist_ok=True)
-    data.write_json(meta_path, meta)
-    prog = data.Progress(n_shards, start=n_shards - len(todo), unit="shards", every=10.0, name="shards")
+    util.write_json(meta_path, meta)
+    prog = util.Progress(n_shards, start=n_shards - len(todo), unit="shards", every=10.0, name="shards")
     t0, new = time.time(), 0
     if cfg.workers == 1:
         results = map(_collect_shard, todo)
@@ -256,7 +257,7 @@ def collect(cfg: CollectConfig) -> dict:
         meta["files"] = sorted(meta["files"] + [f"shard_{s:05d}.npz"])
         meta["n"] += n
         meta["stats"][str(s)] = dict(pairs=n, seconds=round(sec, 1), **st)
-        data.write_json(meta_path, meta)  # atomic: the shard is listed only once it is on disk
+        util.write_json(meta_path, meta)  # atomic: the shard is listed only once it is on disk
         prog.update(len(meta["files"]), force=True, pairs=meta["n"], rate=f"{new / (time.time() - t0) * 3600:.0f}/h")
     if cfg.workers > 1:
         pool.close()
@@ -328,9 +329,9 @@ def replay(cfg: CollectConfig) -> list[str]:
 
 
 def main(argv=None):
-    cfg = data.cli(CollectConfig, PRESETS, argv, description=__doc__.split("\n")[0])
+    cfg = util.cli(CollectConfig, PRESETS, argv, description=__doc__.split("\n")[0])
     replay(cfg) if cfg.replay else collect(cfg)
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

@@ -29,9 +29,11 @@ import numpy as np
 import torch
 
 import data
+import util
 import mujoco  # after data: data sets MUJOCO_GL
 import plan
-from data import Block, UserError
+from data import Block
+from util import UserError
 from experiments.closed_loop import supports
 from experiments.common import parse_seeds
 from observe import A_SHAPE, A_X
@@ -92,7 +94,7 @@ def make_goals(folder: str = "goals/sawyer", n_random: int = 15, seed: int = 201
     meta = json.loads((out / "goals.json").read_text())
     meta["source"] = (f"sawyer_sim.make_goals: goals 0-{n_random - 1} from data.random_goal (numpy Generator({seed}), "
                       f"cubes and rectangles only), goals {n_random}-{len(goals) - 1} = goals/bridge (the public towers)")
-    data.write_json(out / "goals.json", meta)
+    util.write_json(out / "goals.json", meta)
     return out
 
 
@@ -118,15 +120,15 @@ def evaluate(cfg: SawyerEvalConfig, builder: Builder | None = None) -> dict:
     strip = cfg.strip or f"{out}_strip.png"
     goals = load_sawyer_goals(cfg)
     builder = builder or make_builder(cfg)
-    prog = data.Progress(len(goals), unit="goals", name="sawyer", every=0.0)
+    prog = util.Progress(len(goals), unit="goals", name="sawyer", every=0.0)
     results, pics = [], []
     for j, g in enumerate(goals):
         r = builder.build(g, np.random.default_rng([cfg.seed, j]), record=j == 0)
         if j == 0 and r["frames"]:
             f = r["frames"]
             pick = np.linspace(0, len(f) - 1, min(12, len(f))).round().astype(int)
-            data.write_png(strip,
-                           data.image_grid([[r["goal_image"]] + [f[i] for i in pick]]).repeat(2, 0).repeat(2, 1))
+            util.write_png(strip,
+                           util.image_grid([[r["goal_image"]] + [f[i] for i in pick]]).repeat(2, 0).repeat(2, 1))
         pics.append(np.concatenate([r["goal_image"], plan.frame(r["final_image"], r["success"])], 1))
         results.append({k: v for k, v in r.items() if k not in ("goal_image", "final_image", "frames")})
         n_ok = sum(x["success"] for x in results)
@@ -139,8 +141,8 @@ def evaluate(cfg: SawyerEvalConfig, builder: Builder | None = None) -> dict:
                    segments_match=sum(r["n_segments"] == r["n_goal"] for r in results),
                    embedder_loss=[builder.embed_loss[0], builder.embed_loss[-1]] if builder.embed_loss else None,
                    seconds=time.time() - t_start, config=asdict(cfg), goals=results)
-    data.write_json(out + ".json", summary)
-    data.write_png(out + ".png", data.image_grid([pics[i:i + 5] for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
+    util.write_json(out + ".json", summary)
+    util.write_png(out + ".png", util.image_grid([pics[i:i + 5] for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
     print(f"wrote {out}.json, {out}.png (goal | final camera image, green = built)"
           + (f", {strip}" if results else ""))
     print(f"seconds/planned action {summary['plan_seconds_per_action']:.2f} (CEM {cfg.iters} x {cfg.samples}, "
@@ -168,7 +170,7 @@ def true_actions(cfg: SawyerEvalConfig) -> dict:
                goals_built=built, n_goals=len(goals), seconds_per_pick_and_place=(time.time() - t0) / max(len(errs), 1),
                errors=errs)
     path = (cfg.out or "runs/sawyer/true_actions") + ".json"
-    data.write_json(path, {**out, "config": asdict(cfg)})
+    util.write_json(path, {**out, "config": asdict(cfg)})
     print(f"wrote {path}")
     print(f"pick and place with the true actions: {ok}/{len(errs)} blocks within {cfg.place_tol} of their target "
           f"(median error {out['median_error']:.3f}); goals built {built}/{len(goals)}; "
@@ -256,9 +258,9 @@ def probe_segments(cfg: SawyerEvalConfig) -> dict:
     out = cfg.out or "runs/sawyer/probe"
     variant = (("edge-aware" if cfg.edge_aware else "plain linking") + ("" if cfg.absorb_thin else ", thin rims kept")
                + ("" if cfg.grow else ", not grown") + (" + layer cut" if cfg.layer_cut else ""))
-    data.write_json(out + ".json", dict(variant=variant, summary=summary, views=rows, seconds=time.time() - t0,
+    util.write_json(out + ".json", dict(variant=variant, summary=summary, views=rows, seconds=time.time() - t0,
                                         config=asdict(cfg)))
-    data.write_png(out + ".png", data.image_grid([sum(pics[i:i + 5], []) for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
+    util.write_png(out + ".png", util.image_grid([sum(pics[i:i + 5], []) for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
     print(f"wrote {out}.json, {out}.png (goal image | segments | true masks); {variant}; {time.time() - t0:.0f}s")
     return summary
 
@@ -403,7 +405,7 @@ def diagnose_shapes(cfg: SawyerEvalConfig, builder: Builder | None = None) -> di
                    mean_move=dict(rect=mean("rect", "move"), cube=mean("cube", "move")),
                    mean_obs=dict(rect=mean("rect", "obs"), cube=mean("cube", "obs")), rows=rows, config=asdict(cfg))
     out = cfg.out or "runs/sawyer/diagnose_shapes"
-    data.write_json(out + ".json", summary)
+    util.write_json(out + ".json", summary)
     print(f"wrote {out}.json")
     print(f"rectangle steps {n}: a cube costs less on d_m in {summary['cube_wins_d']}/{n}, on d_m + pixel terms in "
           f"{summary['cube_wins_total']}/{n}; mean move term rectangle {summary['mean_move']['rect']:.0f} cube "
@@ -423,14 +425,14 @@ def evaluate_seeds(cfg: SawyerEvalConfig) -> dict:
                               builder)["built"])
     n = len(load_sawyer_goals(cfg))
     mean = float(np.mean(built))
-    data.write_json(out + "_seeds.json", dict(seeds=seeds, built=built, mean=mean, n=n, config=asdict(cfg)))
+    util.write_json(out + "_seeds.json", dict(seeds=seeds, built=built, mean=mean, n=n, config=asdict(cfg)))
     print(f"wrote {out}_seeds.json")
     print(f"sawyer built mean {mean:.1f}/{n} over seeds {','.join(map(str, seeds))} ({', '.join(f'{b}/{n}' for b in built)})")
     return dict(seeds=seeds, built=built, mean=mean)
 
 
 def main(argv=None):
-    cfg = data.cli(SawyerEvalConfig, PRESETS, argv, description=__doc__.split("\n")[0])
+    cfg = util.cli(SawyerEvalConfig, PRESETS, argv, description=__doc__.split("\n")[0])
     if cfg.iters < 1 or cfg.samples < 2 or not 0 < cfg.extra_frac <= 1:
         raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
     if cfg.search not in plan.SEARCHES:
@@ -455,4 +457,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

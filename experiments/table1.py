@@ -21,9 +21,10 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import data
+import util
 import plan
 import train
-from data import UserError
+from util import UserError
 from experiments import closed_loop
 from experiments.common import tower_sets
 from plan import run
@@ -163,10 +164,10 @@ def table(cfg: Table1Config, path: str = "") -> str:
                      + f" | {c['seconds_per_action']:.2f} | " + (", ".join(f"{k} {n}" for k, n in fe.items() if n) or "none")
                      + f" (builds with an out-of-order step: {c['closed_loop']['builds_with_order_error']}) |")
     text = "\n".join(lines) + "\n"
-    data.atomic_write(path, lambda p: Path(p).write_text(text))
-    data.write_json(Path(path).with_suffix(".json"), dict(rows=cells, config=asdict(cfg)))
+    util.atomic_write(path, lambda p: Path(p).write_text(text))
+    util.write_json(Path(path).with_suffix(".json"), dict(rows=cells, config=asdict(cfg)))
     png = Path(path).with_name(Path(path).stem + "_accuracy.png")
-    data.write_png(png, accuracy_plot({c["label"]: c["curve"] for c in cells.values()}))
+    util.write_png(png, accuracy_plot({c["label"]: c["curve"] for c in cells.values()}))
     print(text)
     print(f"wrote {path}, its json and {png} (accuracy at thresholds {', '.join(f'{t:g}' for t in plan.THRESHOLDS)})")
     return lines[4]
@@ -178,7 +179,7 @@ def parse(argv=None) -> Table1Config:
     >>> c = parse(["--paper", "--table-methods", "ours"]); c.iters, c.table_methods
     (5, 'ours')
     """
-    cfg = data.cli(Table1Config, plan.PRESETS, argv, description=__doc__.split("\n")[0])
+    cfg = util.cli(Table1Config, plan.PRESETS, argv, description=__doc__.split("\n")[0])
     plan.check_config(cfg)
     entries(cfg)
     return cfg
@@ -189,4 +190,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import data
+import util
 import plan
 from experiments import compare_goals, diagnose, figures, sawyer_eval, table1
 
@@ -38,7 +39,7 @@ def test_our_world_renders_the_public_goals(tmp_path):
     iou, mae = compare_goals.compare_goals(GOALS / "stacked", figure=str(fig))
     assert iou > 0.98 and mae < 1.5
     saved = json.loads(fig.with_suffix(".json").read_text())
-    assert saved["goals"] == 50 and abs(saved["mask_iou"] - iou) < 1e-9 and data.read_png(fig).shape[2] == 3
+    assert saved["goals"] == 50 and abs(saved["mask_iou"] - iou) < 1e-9 and util.read_png(fig).shape[2] == 3
 
 
 def test_goal_file_with_unknown_shape_is_refused(tmp_path):
@@ -74,9 +75,9 @@ def test_table1_with_the_object_oracle_on_one_goal(tmp_path, capsys):
     stamp = rec.stat().st_mtime_ns
     table1.table(table1.parse(args + ["--oracle-samples", "21"]))
     assert rec.stat().st_mtime_ns == stamp
-    with pytest.raises(data.UserError, match="unknown method 'magic'"):
+    with pytest.raises(util.UserError, match="unknown method 'magic'"):
         table1.parse(["--table-methods", "ours,magic"])
-    with pytest.raises(data.UserError, match="unknown search 'beam'"):
+    with pytest.raises(util.UserError, match="unknown search 'beam'"):
         table1.parse(["--table-methods", "ours:beam"])
 
 
@@ -143,7 +144,7 @@ def test_a_single_rendered_block_is_not_split_and_the_layer_cut_splits_a_one_col
 
 def test_probe_segments_on_two_goals_and_its_bad_input(tmp_path, capsys):
     out = tmp_path / "probe"
-    cfg = data.cli(sawyer_eval.SawyerEvalConfig, sawyer_eval.PRESETS,
+    cfg = util.cli(sawyer_eval.SawyerEvalConfig, sawyer_eval.PRESETS,
                    ["--probe-segments", "--limit", "2", "--out", str(out)])
     summary = sawyer_eval.probe_segments(cfg)
     lines = capsys.readouterr().out.strip().splitlines()
@@ -212,7 +213,7 @@ def test_closed_loop_report_names_each_search_beside_the_teacher_forced_shares(t
     assert lines[0].startswith("closed-loop --search per-goal (") and "order 2 (100%)" in lines[0], lines
     assert lines[0].endswith("failed builds holding a block of the wrong shape 1/2"), lines
     assert lines[1].startswith("teacher-forced --search cem (") and "4 steps): perception 25%" in lines[1], lines
-    with pytest.raises(data.UserError, match="no .*diagnose.json: run `python -m experiments.diagnose"):
+    with pytest.raises(util.UserError, match="no .*diagnose.json: run `python -m experiments.diagnose"):
         closed_loop.main([str(tmp_path / "run"), "--diagnose", str(tmp_path / "none/diagnose.json")])
 
 
@@ -225,7 +226,7 @@ def test_every_config_prints_its_help(capsys):
                unet_baseline.UNetBaselineConfig, table1.Table1Config, validate.ValidateConfig]
     for cls in configs:
         with pytest.raises(SystemExit) as e:
-            data.cli(cls, {}, ["--help"])
+            util.cli(cls, {}, ["--help"])
         assert e.value.code == 0, cls
         assert "--seed" in capsys.readouterr().out or cls in (compare_goals.CompareConfig, bench_train.BenchConfig)
 
@@ -242,7 +243,7 @@ def test_validate_builds_once_per_seed_and_prints_the_mean(tmp_path, capsys):
     rows = [json.loads(l) for l in (tmp_path / "validation.jsonl").read_text().splitlines()]
     assert [r["seed"] for r in rows] == [0, 1] and all(r["n"] == 3 for r in rows)  # one goal of each of the 3 sets
     assert (tmp_path / "o2p2_medium").is_dir() and (tmp_path / "o2p2_medium_seed1").is_dir()
-    with pytest.raises(data.UserError, match="repeats a seed"):
+    with pytest.raises(util.UserError, match="repeats a seed"):
         validate.main(args + ["--seeds", "0,0"])
 
 

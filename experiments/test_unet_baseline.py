@@ -10,10 +10,12 @@ import pytest
 import torch
 
 import data
+import util
 import observe
 import plan
 import train
-from data import Block, UserError
+from data import Block
+from util import UserError
 from experiments import unet_baseline as ub
 from perceive import images
 
@@ -128,7 +130,7 @@ def test_planning_on_a_one_block_goal_picks_a_nearer_prediction_than_random():
 def test_planning_without_weights_names_the_training_command(tmp_path, capsys):
     args = ["--table", "--goals", str(GOALS / "pyramid"), "--weights", str(tmp_path / "none.pt")]
     with pytest.raises(SystemExit) as e:
-        data.main_guard(lambda: ub.main(args))
+        util.main_guard(lambda: ub.main(args))
     err = capsys.readouterr().err.strip()
     assert e.value.code == 2 and "\n" not in err
     assert err.startswith("error: no trained pixel predictor") and ub.TRAIN_COMMAND in err

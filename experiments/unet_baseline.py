@@ -44,10 +44,11 @@ import torch
 from torch import nn
 
 import data
+import util
 import observe
 import plan
 import train
-from data import UserError
+from util import UserError
 from experiments.common import tower_sets
 from perceive import images
 
@@ -253,7 +254,7 @@ def prediction_grid(model: UNet, I0: np.ndarray, I1: np.ndarray) -> np.ndarray:
     model.eval()
     pred = model(images(I0).to(next(model.parameters()).device))
     model.train(was_training)
-    return data.image_grid([[I0[i], train.to_uint8(pred[i]), I1[i]] for i in range(len(I0))])
+    return util.image_grid([[I0[i], train.to_uint8(pred[i]), I1[i]] for i in range(len(I0))])
 
 
 def train_predictor(cfg: UNetBaselineConfig) -> dict:
@@ -263,7 +264,7 @@ def train_predictor(cfg: UNetBaselineConfig) -> dict:
     if min(tcfg.steps, tcfg.batch, tcfg.heldout, tcfg.eval_every) <= 0:
         raise UserError("--steps, --train-batch, --heldout and --eval-every must be positive")
     device, precision = train.setup(tcfg)  # device, threads and precision as train.py chooses them
-    rng = data.seed_everything(cfg.seed)
+    rng = util.seed_everything(cfg.seed)
     out = Path(cfg.out)
     ckpt_path = out / "ckpt.pt"
     vgg = train.load_vgg(cfg.vgg)
@@ -279,16 +280,16 @@ def train_predictor(cfg: UNetBaselineConfig) -> dict:
     st = dict(step=0, seconds=0.0, history=[], evals=[])
     if train.resume(ckpt_path, model, opt, model_config(model), st, device) is not None:
         rng = np.random.default_rng([cfg.seed, st["step"]])  # a resumed run draws new batches
-        print(f"resuming {ckpt_path} at step {st['step']} ({data.fmt_time(st['seconds'])} trained)")
+        print(f"resuming {ckpt_path} at step {st['step']} ({util.fmt_time(st['seconds'])} trained)")
     else:
         st["sigma2"] = train.vgg_scale(vgg, images(I1[train_idx[:64]]).to(device))  # sigma2 = mean(phi(I_ref)^2)
-    data.write_json(out / "config.json", asdict(cfg))
+    util.write_json(out / "config.json", asdict(cfg))
     n_params = sum(p.numel() for p in model.parameters())
     print(f"training f_pixels on {len(train_idx)} pairs ({len(held_idx)} held out), {n_params:,} parameters, "
           f"device {device}, threads {cfg.threads}, VGG " + (f"relu2_2, sigma2 {st['sigma2']:.4g}" if vgg is not None else "off"))
 
     budget = tcfg.minutes * 60 if tcfg.minutes > 0 else math.inf
-    prog = data.Progress(tcfg.steps, start=st["step"], unit="steps", every=5.0, budget_s=budget - st["seconds"])
+    prog = util.Progress(tcfg.steps, start=st["step"], unit="steps", every=5.0, budget_s=budget - st["seconds"])
     ours = dict(kind=KIND, model_config=model_config(model), config=asdict(cfg))  # in place of O2P2's entries
     checkpoint = lambda: train.save_checkpoint(ckpt_path, model, opt, tcfg, **ours, **st)
     t_saved, avg = time.time(), {}
@@ -325,15 +326,15 @@ def train_predictor(cfg: UNetBaselineConfig) -> dict:
     final = st["evals"][-1] if st["evals"] and st["evals"][-1]["step"] == st["step"] else None
     metrics = {k: final[k] for k in ("mse_I1", "mse_I1_copyI0")} if final else held_out_eval()
     checkpoint()
-    data.write_json(out / "metrics.json", dict(heldout=metrics, step=st["step"], seconds=st["seconds"],
+    util.write_json(out / "metrics.json", dict(heldout=metrics, step=st["step"], seconds=st["seconds"],
                                                parameters=n_params, threads=cfg.threads, precision=precision,
                                                evals=st["evals"], history=st["history"]))
-    data.write_png(out / "grid.png", prediction_grid(model, I0[held_idx[:6]], I1[held_idx[:6]]))
+    util.write_png(out / "grid.png", prediction_grid(model, I0[held_idx[:6]], I1[held_idx[:6]]))
     if cfg.export:
         train.save_checkpoint(cfg.export, model.half(), None, tcfg, **ours)
         model.float()
         print(f"exported the weights as float16 to {cfg.export}")
-    print(f"trained to step {st['step']} in {data.fmt_time(st['seconds'])} ({precision}, {cfg.threads} threads)")
+    print(f"trained to step {st['step']} in {util.fmt_time(st['seconds'])} ({precision}, {cfg.threads} threads)")
     print(f"wrote {out}/ckpt.pt, config.json, metrics.json, grid.png (I0 | predicted I1 | I1)")
     print(train.report(metrics))
     return metrics
@@ -404,7 +405,7 @@ class PixelEpisode(plan.Episode):
 def setup_planning(cfg: UNetBaselineConfig) -> Pixels:
     """The trained predictor (or the error that names its training command), before anything slow."""
     torch.set_num_threads(cfg.threads)
-    data.seed_everything(cfg.seed)
+    util.seed_everything(cfg.seed)
     model = load_predictor(cfg.weights, cfg.device)
     return Pixels(model, cfg.device, cfg.batch, train.choose_precision(cfg.precision, torch.device(cfg.device)))
 
@@ -418,7 +419,7 @@ def table_column(cfg: UNetBaselineConfig) -> dict:
     out = Path(cfg.out) / "table"
     pcfg = plan_config(cfg, str(out))
     goals = {s: data.load_goals(s)[cfg.first: cfg.first + cfg.limit if cfg.limit else None] for s in sets}
-    prog = data.Progress(sum(len(g["blocks"]) for gs in goals.values() for g in gs), unit="actions", every=5.0, name="plan")
+    prog = util.Progress(sum(len(g["blocks"]) for gs in goals.values() for g in gs), unit="actions", every=5.0, name="plan")
     renderer, results, done, rows = observe.SegmentRenderer(), [], 0, []
     plan.TIMERS.clear()
     for s in sets:
@@ -439,7 +440,7 @@ def table_column(cfg: UNetBaselineConfig) -> dict:
                    accuracy_vs_threshold=plan.accuracy_curve(results),
                    per_set={name: [r["success"] for r in results if r["set"] == name] for name, *_ in rows},
                    config=asdict(cfg))
-    data.write_json(out / "summary.json", summary)
+    util.write_json(out / "summary.json", summary)
     label = (f"this code (U-Net stand-in {cfg.weights}, --search {cfg.search} {cfg.iters}x{cfg.samples}, "
              f"{'all' if not cfg.limit else cfg.limit} goals/set from goal {cfg.first} of "
              f"{', '.join(name for name, *_ in rows)})")
@@ -449,7 +450,7 @@ def table_column(cfg: UNetBaselineConfig) -> dict:
     lines += [f"| {name} | {k}/{m} | {s:.2f} |" for name, k, m, s in rows]
     text = "\n".join(lines) + "\n"
     path = Path(cfg.out) / "table1_savp.md"
-    data.atomic_write(path, lambda p: Path(p).write_text(text))
+    util.atomic_write(path, lambda p: Path(p).write_text(text))
     print(text)
     print(f"seconds/action {sec:.2f} (mean over {n_actions} actions; CEM {cfg.iters} x {cfg.samples}; {plan.TIMERS.share()})")
     print(f"wrote {path}, {out}/summary.json, per-goal json and goal | built pictures")
@@ -486,7 +487,7 @@ def figure(cfg: UNetBaselineConfig) -> Path:
             print(f"figure {s.name}/{goal['id']}  d {r['step']['d']:.2f}  first block {'near' if ok else 'off'} the goal")
     renderer.close()
     path = Path(cfg.out) / "fig_savp.png"
-    data.write_png(path, data.image_grid(rows).repeat(2, 0).repeat(2, 1))
+    util.write_png(path, util.image_grid(rows).repeat(2, 0).repeat(2, 1))
     print(f"wrote {path} (goal | predicted I1 for the chosen first action | MuJoCo)")
     return path
 
@@ -511,7 +512,7 @@ def parse(argv=None) -> UNetBaselineConfig:
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     argv = [x for a in argv for x in (["--mode", MODE_FLAGS[a]] if a in MODE_FLAGS else [a])]
-    cfg = data.cli(UNetBaselineConfig, PRESETS, argv, description=__doc__.split("\n")[0])
+    cfg = util.cli(UNetBaselineConfig, PRESETS, argv, description=__doc__.split("\n")[0])
     check_config(cfg)
     return cfg
 
@@ -522,4 +523,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)

@@ -25,7 +25,7 @@ import sys
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
-import data
+import util
 import plan
 import train
 from experiments import closed_loop
@@ -62,7 +62,7 @@ def validation_goals(cfg: ValidateConfig) -> Path:
     for s in SETS:
         src = Path(cfg.goals).resolve() / s
         if not (src / "goals.json").exists():
-            raise data.UserError(f"{src} is not a goal set (no goals.json): pass --goals FOLDER holding {', '.join(SETS)}")
+            raise util.UserError(f"{src} is not a goal set (no goals.json): pass --goals FOLDER holding {', '.join(SETS)}")
         link = folder / s
         if not link.exists():
             link.symlink_to(src, target_is_directory=True)
@@ -111,9 +111,9 @@ def split_positional(argv: list[str]) -> tuple[list[str], list[str]]:
 
 def main(argv=None):
     ckpts, flags = split_positional(sys.argv[1:] if argv is None else argv)
-    cfg = data.cli(ValidateConfig, {}, flags, description=__doc__.split("\n")[0])
+    cfg = util.cli(ValidateConfig, {}, flags, description=__doc__.split("\n")[0])
     if not ckpts:
-        raise data.UserError("name one or more checkpoints, e.g. python -m experiments.validate results/o2p2_medium.pt")
+        raise util.UserError("name one or more checkpoints, e.g. python -m experiments.validate results/o2p2_medium.pt")
     for c in ckpts:  # every candidate, before anything is built: "no checkpoint at ..." or "... is not an O2P2 checkpoint"
         train.read_weights(c)
     seeds = parse_seeds(cfg.seeds)
@@ -126,4 +126,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    data.main_guard(main)
+    util.main_guard(main)
