@@ -1,4 +1,4 @@
-"""data.py -- the block world of O2P2 (Janner et al., ICLR 2019), Section 4.1.
+"""data.py -- the block world of O2P2 (Janner et al., ICLR 2019), Section 3.1.
 
     python data.py --tiny                          # 1024 pairs into data/tiny, about a minute on 2 cores
     python data.py --n 60000 --out data/train      # the paper's training set
@@ -741,7 +741,7 @@ def pad_objects(d: dict[str, np.ndarray], K: int) -> dict[str, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Goals: the authors' goal towers, new ones (Sec. 4.3), the action that rebuilds a goal block
+# Goals: the authors' goal towers, new ones (Sec. 3.3), the action that rebuilds a goal block
 # ----------------------------------------------------------------------------------------------
 def goal_sets(folder) -> list[Path]:
     """``folder`` itself if it holds goals.json, else its sub-folders that do."""

@@ -1,5 +1,5 @@
 """plan.py -- planning with the learned model: build goal towers (O2P2, Janner et al. ICLR 2019,
-Section 2.5, Algorithm 1), and score the builds as Table 1 does (Sec. 4.2).
+Section 2.5, Algorithm 1), and score the builds as Table 1 does (Sec. 3.2).
 
     python plan.py --goals goals/pyramid --limit 3                  # ours, results/o2p2_medium.pt
 
@@ -8,7 +8,7 @@ CEM; lines 8-10: f_percept and f_physics; the four methods), then the metric, th
 builds a folder of goals.  Line 6's renderer is observe.py.  Table 1, the diagnosis and Figs. 6-9
 run this planner from experiments/ (table1.py, diagnose.py, figures.py).
 
-Methods (Sec. 4.2, Table 1): ``ours`` (learned physics), ``nophysics`` (O_bar = O),
+Methods (Sec. 3.2, Table 1): ``ours`` (learned physics), ``nophysics`` (O_bar = O),
 ``oracle-pixels`` (MuJoCo simulates each sampled action; cost = pixel L2 between the simulated
 outcome and the goal image) and ``oracle-objects`` (MuJoCo, and the cost of a sample is the pixel
 L2 between the simulated new block's segment and its nearest remaining goal segment).  All four run
@@ -49,7 +49,7 @@ RECT = SHAPES.index("horizontal_rectangle")
 
 
 # ==============================================================================================
-# ALGO LOGIC: Algorithm 1 and what it runs with (Sec. 2.5), the metric (Sec. 4.2)
+# ALGO LOGIC: Algorithm 1 and what it runs with (Sec. 2.5), the metric (Sec. 3.2)
 # ==============================================================================================
 # ----------------------------------------------------------------------------------------------
 # Algorithm 1 (Planning Procedure)
@@ -99,7 +99,7 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
 
     embed           actions (M, 8) numpy -> o_m torch (M, 1, D): replaces lines 6-8's
                     f_percept(observe(a)) (``observe`` is then not called), e.g. an embedder of
-                    actions, o_m = f_embed(a_m) (Sec. 4.4, sawyer_sim.py), or lines 6 and 8
+                    actions, o_m = f_embed(a_m) (Sec. 3.4, sawyer_sim.py), or lines 6 and 8
                     overlapped over two processes (``observe.SegmentProcess.encode``, the same values)
     extra_cost      (actions (M, 8), o_m (M, D), o_bar (M, D), goal_index (M,) numpy ints into the
                     original S_goal / O_goal rows) -> torch or numpy (M,): added to d_m before line

@@ -1,9 +1,9 @@
 """sawyer_sim.py -- a simulated Sawyer arm builds the goal towers from camera images (O2P2,
-Janner et al. ICLR 2019, Section 4.4 "Transfer to Robotic Arm" and appendix "Sawyer results").
+Janner et al. ICLR 2019, Section 3.4 "Transfer to Robotic Arm" and appendix "Sawyer results").
 
     python -m experiments.sawyer_eval          # 25 goals, last line `sawyer built n/25`
 
-The file reads as Section 4.4: first the method, then, under its own banner, the simulated arm
+The file reads as Section 3.4: first the method, then, under its own banner, the simulated arm
 that stands in for the robot.  The evaluation, its ablations, the segmentation's count probe and
 the pick-and-place check with true actions are experiments/sawyer_eval.py.
 
@@ -77,7 +77,7 @@ PICKABLE = ("cube", "horizontal_rectangle")  # what the parallel gripper holds
 
 
 # ==============================================================================================
-# ALGO LOGIC: Section 4.4, the method
+# ALGO LOGIC: Section 3.4, the method
 # ==============================================================================================
 # ----------------------------------------------------------------------------------------------
 # 1. Segmentation of camera images: colour filter, components, mean colour, nearest mask
@@ -471,7 +471,7 @@ def train_embedder(actions: np.ndarray, o: torch.Tensor, steps: int = 3000, seed
 # ----------------------------------------------------------------------------------------------
 def pixel_terms(f_render, O_goal: torch.Tensor, S_goal: torch.Tensor, w_obs: float = 10.0, w_move: float = 10.0,
                 frac: float = 0.25):
-    """Sec. 4.4's two pixel terms as ``algorithm1``'s ``extra_cost`` hook: "a pixelwise L2 distance
+    """Sec. 3.4's two pixel terms as ``algorithm1``'s ``extra_cost`` hook: "a pixelwise L2 distance
     between the observed and rendered object segments and between the rendered object segments
     before and after use of the physics module",
 
@@ -556,7 +556,7 @@ def action_bounds() -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass
 class SawyerConfig:
-    """The Sec. 4.4 method's settings (``Builder``); experiments/sawyer_eval.py adds the goals and outputs."""
+    """The Sec. 3.4 method's settings (``Builder``); experiments/sawyer_eval.py adds the goals and outputs."""
     checkpoint: str = "results/o2p2_medium.pt"
     "trained O2P2 weights (train.load_model)"
     embedder: bool = True
@@ -651,7 +651,7 @@ class Builder:
         plan_s, t_exec = [0.0], [0.0]
         O_goal = self.learned.percept(S_goal[None])[0] if len(S_goal) else None
 
-        extra_cost = None  # Sec. 4.4's two pixel terms
+        extra_cost = None  # Sec. 3.4's two pixel terms
         if cfg.extra_terms and O_goal is not None:
             extra_cost = pixel_terms(lambda O: self.model.render(O, None), O_goal, S_goal, cfg.w_obs, cfg.w_move,
                                      cfg.extra_frac)
@@ -690,8 +690,8 @@ class Builder:
 
 
 # ==============================================================================================
-# The simulated arm: it stands in for the robot (Sawyer) of Sec. 4.4.  Not the method: the world
-# the method acts in, as data.World is for Sec. 4.1.
+# The simulated arm: it stands in for the robot (Sawyer) of Sec. 3.4.  Not the method: the world
+# the method acts in, as data.World is for Sec. 3.1.
 #
 # The arm (``arm_xml``): primitive geoms with Sawyer's link proportions (its URDF: shoulder 0.317 m
 # above the base and 0.081 m forward, upper arm 0.40 m, forearm 0.40 m, wrist-to-flange 0.17 m)

@@ -529,7 +529,7 @@ CHECKS = {  # n: (title, exercise file, checker, wall time of `python -m assignm
     2: ("Sec. 2.3  the heatmap composite", "ex2_composite.py", check_2, "2.7 s"),
     3: ("Sec. 2.4  module-wise supervision", "ex3_supervision.py", check_3, "2.9 s"),
     4: ("Sec. 2.5  Algorithm 1 lines 11-14 and CEM", "ex4_planning.py", check_4, "2.6 s"),
-    5: ("Sec. 4.2  the tower metric", "ex5_metric.py", check_5, "2.6 s"),
+    5: ("Sec. 3.2  the tower metric", "ex5_metric.py", check_5, "2.6 s"),
     6: ("open-ended: physics or not (wiring only)", "ex6_ablation.py", check_6, "4.7 s"),
 }  # of which ~2.5 s is importing torch and MuJoCo; the checks themselves take 0.3-0.6 s
 

@@ -1,4 +1,4 @@
-"""Exercise 5 -- the tower metric (Sec. 4.2, Table 1).          check: python -m assignments.check 5
+"""Exercise 5 -- the tower metric (Sec. 3.2, Table 1).          check: python -m assignments.check 5
 
 A build (the blocks the planner placed, read back from the simulator) is scored against its goal:
 

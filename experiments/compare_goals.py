@@ -1,5 +1,5 @@
 """experiments/compare_goals.py -- is our block world the authors' world?  Re-render every public goal
-tower of O2P2 (Janner et al., ICLR 2019, Sec. 4.1) from its json state in data.py's scene and compare
+tower of O2P2 (Janner et al., ICLR 2019, Sec. 3.1) from its json state in data.py's scene and compare
 with the authors' png and masks.
 
     python -m experiments.compare_goals --goals goals     # one line per set, then `goals 240  mask_iou ..  pixel_mae ..`

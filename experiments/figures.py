@@ -1,4 +1,4 @@
-"""experiments/figures.py -- Figs. 6-9 of O2P2 (Janner et al., ICLR 2019, Secs. 4.2-4.3), drawn with
+"""experiments/figures.py -- Figs. 6-9 of O2P2 (Janner et al., ICLR 2019, Secs. 3.2-3.3), drawn with
 plan.py's planner and the trained model (numpy only).
 
     python -m experiments.figures                 # Figs. 6-9 -> runs/figures/fig*.png

@@ -3,7 +3,7 @@
     python -m experiments.planner_pairs --goals 200 --out ~/.cache/o2p2/planner1   # collect
     python -m experiments.planner_pairs --replay runs/plan/ours                     # the model's error there
 
-The paper trains on pairs of its sampling only (Sec. 4.1: a held block over up to four resting
+The paper trains on pairs of its sampling only (Sec. 3.1: a held block over up to four resting
 blocks).  Algorithm 1 (Sec. 2.5) visits other states: partial towers of up to eight blocks, its own
 earlier mistakes, and candidate actions gathered where the model scores them well, which includes
 where the model is wrong.  Not in the paper: this script builds random goal structures

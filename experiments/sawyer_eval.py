@@ -1,5 +1,5 @@
 """experiments/sawyer_eval.py -- the simulated Sawyer of sawyer_sim.py builds the 25 goals of
-goals/sawyer from camera images (O2P2, Janner et al. ICLR 2019, Sec. 4.4 and appendix "Sawyer results").
+goals/sawyer from camera images (O2P2, Janner et al. ICLR 2019, Sec. 3.4 and appendix "Sawyer results").
 
     python -m experiments.sawyer_eval                         # 25 goals, last line `sawyer built n/25`
     python -m experiments.sawyer_eval --no-extra-terms        # an ablation (also --no-nn-masks, --no-mean-fill, --no-embedder)
@@ -43,7 +43,7 @@ from sawyer_sim import PICKABLE, SHAPES, WORKSPACE, Builder, SawyerConfig, Sawye
 
 @dataclass
 class SawyerEvalConfig(SawyerConfig):
-    """Build goal towers with the simulated Sawyer from camera images (Sec. 4.4), and score them."""
+    """Build goal towers with the simulated Sawyer from camera images (Sec. 3.4), and score them."""
     true_actions: bool = False
     "instead of planning: pick and place every goal block at its true pose; how often within --place-tol"
     make_goals: bool = False

@@ -1,4 +1,4 @@
-"""experiments/table1.py -- Table 1 of O2P2 (Janner et al., ICLR 2019, Sec. 4.2): the accuracy of each
+"""experiments/table1.py -- Table 1 of O2P2 (Janner et al., ICLR 2019, Sec. 3.2): the accuracy of each
 planning method on the goal towers, built with plan.py's Algorithm 1.
 
     python -m experiments.table1 --goals goals --limit 10 --table-methods ours   # Ours on the 60 goals of the README

@@ -104,7 +104,7 @@ def test_sawyer_eval_refuses_a_goal_set_with_a_pyramid():
 
 
 # ---------------------------------------------------------------------------------------------
-# The Sawyer's segmentation (sawyer_sim.py, Sec. 4.4) and its count probe (sawyer_eval --probe-segments)
+# The Sawyer's segmentation (sawyer_sim.py, Sec. 3.4) and its count probe (sawyer_eval --probe-segments)
 # ---------------------------------------------------------------------------------------------
 def test_two_touching_blocks_with_a_blended_edge_are_two_segments():
     import sawyer_sim as S

@@ -1,6 +1,6 @@
 """experiments/unet_baseline.py -- Table 1's black-box column, with a deterministic U-Net standing in
 for SAVP: an object-agnostic pixel predictor planned with the same Algorithm 1 and CEM as ours
-(O2P2, Janner et al. ICLR 2019, Sec. 4.2, the SAVP row of Table 1).
+(O2P2, Janner et al. ICLR 2019, Sec. 3.2, the SAVP row of Table 1).
 
     python -m experiments.unet_baseline --tiny                         # on data/tiny (python data.py --tiny), 1 min -> runs/savp_tiny/
     python -m experiments.unet_baseline --export results/savp_unet.pt  # the shipped stand-in: 55 min on 2 cores -> runs/savp/
@@ -16,7 +16,7 @@ and checkpoints; it sees no segments, masks or objects (README, "Differences fro
     I1_hat = f_pixels(I0)                            I0 already shows the held block where it is released
     L      = L2(I1_hat, I1) + L_VGG(I1_hat, I1)      train.image_losses, as L_physics of Sec. 2.4
 
-Planning (Sec. 4.2: "the cost function of samples is evaluated directly on pixels; the sampling-based
+Planning (Sec. 3.2: "the cost function of samples is evaluated directly on pixels; the sampling-based
 planning routine is otherwise the same") runs plan.algorithm1 with plan.py's search, budget and flags:
 
     line 6      I0_m = the current scene image with a_m's block pasted in at its pose (observe.SegmentRenderer)
