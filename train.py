@@ -702,37 +702,11 @@ def prediction_grid(model: O2P2, b: dict, n: int = 6) -> np.ndarray:
     return util.image_grid(rows)
 
 
-def line_plot(series: dict[str, tuple[list, list]], w: int = 480, h: int = 240, log: bool = True) -> np.ndarray:
-    """A minimal line plot (numpy only): each series (xs, ys) a coloured polyline on a white
-    canvas, x shared across series, log-scaled y.  No axes text; the caption goes in the README.
-
-    >>> line_plot({"a": ([0, 1, 2], [1.0, 0.5, 0.1])}, w=8, h=4).shape
-    (4, 8, 3)
-    """
-    img = np.full((h, w, 3), 255, np.uint8)
-    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14)]
-    series = [(np.asarray(x, float), np.log10(np.maximum(y, 1e-8)) if log else np.asarray(y, float))
-              for x, y in series.values() if len(y)]
-    if not series:
-        return img
-    x_lo, x_hi = min(x.min() for x, _ in series), max(x.max() for x, _ in series)
-    lo, hi = min(v.min() for _, v in series), max(v.max() for _, v in series)
-    for y in np.linspace(0, h - 1, 5).astype(int):
-        img[y, :] = 230
-    for (x, v), c in zip(series, colours):
-        xs = (x - x_lo) / max(x_hi - x_lo, 1e-9) * (w - 1)
-        ys = (h - 1) - (v - lo) / max(hi - lo, 1e-9) * (h - 1)
-        for x0, y0, x1, y1 in zip(xs[:-1], ys[:-1], xs[1:], ys[1:]):
-            for t in np.linspace(0, 1, int(max(abs(x1 - x0), abs(y1 - y0))) + 2):
-                img[int(round(y0 + t * (y1 - y0))), int(round(x0 + t * (x1 - x0)))] = c
-    return img
-
-
 def loss_figure(history: list, evals: list) -> np.ndarray:
     """Training L_percept (blue) and L_physics (red), held-out mse_I0 (green) and mse_I1 (purple)."""
     xs = [h["step"] for h in history]
     ex = [e["step"] for e in evals]
-    return line_plot({"L_percept": (xs, [h["L_percept"] for h in history]),
+    return util.line_plot({"L_percept": (xs, [h["L_percept"] for h in history]),
                       "L_physics": (xs, [h["L_physics"] for h in history]),
                       "mse_I0": (ex, [e["mse_I0"] for e in evals]), "mse_I1": (ex, [e["mse_I1"] for e in evals])})
 
@@ -745,7 +719,7 @@ def probe_figure(evals: list) -> np.ndarray:
     """
     ev = [e for e in evals if "probe" in e]
     xs = [e["step"] for e in ev]
-    return line_plot({k: (xs, [e["probe"][k] for e in ev]) for k in ("held_ratio", "match_held", "match_all")}, log=False)
+    return util.line_plot({k: (xs, [e["probe"][k] for e in ev]) for k in ("held_ratio", "match_held", "match_all")}, log=False)
 
 
 def main(argv=None):

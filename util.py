@@ -277,3 +277,28 @@ def image_grid(rows: list[list[np.ndarray]], pad: int = 2) -> np.ndarray:
             out[pad + i * (h + pad):pad + i * (h + pad) + h, pad + j * (w + pad):pad + j * (w + pad) + w] = im
     return out
 
+
+def line_plot(series: dict[str, tuple[list, list]], w: int = 480, h: int = 240, log: bool = True) -> np.ndarray:
+    """A minimal line plot (numpy only): each series (xs, ys) a coloured polyline on a white
+    canvas, x shared across series, log-scaled y.  No axes text; the caption goes in the README.
+
+    >>> line_plot({"a": ([0, 1, 2], [1.0, 0.5, 0.1])}, w=8, h=4).shape
+    (4, 8, 3)
+    """
+    img = np.full((h, w, 3), 255, np.uint8)
+    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14)]
+    series = [(np.asarray(x, float), np.log10(np.maximum(y, 1e-8)) if log else np.asarray(y, float))
+              for x, y in series.values() if len(y)]
+    if not series:
+        return img
+    x_lo, x_hi = min(x.min() for x, _ in series), max(x.max() for x, _ in series)
+    lo, hi = min(v.min() for _, v in series), max(v.max() for _, v in series)
+    for y in np.linspace(0, h - 1, 5).astype(int):
+        img[y, :] = 230
+    for (x, v), c in zip(series, colours):
+        xs = (x - x_lo) / max(x_hi - x_lo, 1e-9) * (w - 1)
+        ys = (h - 1) - (v - lo) / max(hi - lo, 1e-9) * (h - 1)
+        for x0, y0, x1, y1 in zip(xs[:-1], ys[:-1], xs[1:], ys[1:]):
+            for t in np.linspace(0, 1, int(max(abs(x1 - x0), abs(y1 - y0))) + 2):
+                img[int(round(y0 + t * (y1 - y0))), int(round(x0 + t * (x1 - x0)))] = c
+    return img

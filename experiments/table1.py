@@ -23,7 +23,6 @@ from pathlib import Path
 import data
 import util
 import plan
-import train
 from util import UserError
 from experiments import closed_loop
 from experiments.common import tower_sets
@@ -119,7 +118,7 @@ def records(folder: Path, set_dir: Path, goals: list[dict]) -> list[dict]:
 
 def accuracy_plot(curves: dict[str, list]) -> "np.ndarray":
     """Accuracy (0-1) against the threshold, one line per row, thresholds evenly spaced (plan.THRESHOLDS)."""
-    return train.line_plot({k: (list(range(len(c))), [a for _, a in c]) for k, c in curves.items()}, log=False)
+    return util.line_plot({k: (list(range(len(c))), [a for _, a in c]) for k, c in curves.items()}, log=False)
 
 
 def table(cfg: Table1Config, path: str = "") -> str:
