@@ -4,9 +4,10 @@
 - ``cli``: a config dataclass becomes argparse, each field's docstring its ``--help``, with presets;
 - ``seed_everything``, ``Progress`` (one line every few seconds), ``Timers`` (time shares), ``fmt_time``;
 - ``atomic_write`` and ``write_json``: a reader never sees half a file, so an interrupted run resumes;
-- ``write_png`` / ``read_png``: an 8-bit PNG codec on zlib alone, and ``image_grid`` to tile figures.
+- ``write_png`` / ``read_png``: an 8-bit PNG codec on zlib alone, ``image_grid`` to tile figures and
+  ``line_plot`` for curves.
 
-It imports nothing of the project (data.py re-exports these names for the scripts).
+It imports nothing of the project.
 """
 from __future__ import annotations
 
