@@ -250,3 +250,72 @@ def test_validate_builds_once_per_seed_and_prints_the_mean(tmp_path, capsys):
 def test_validate_refuses_a_file_that_is_not_a_checkpoint_by_name():
     rc, log = run("experiments.validate", "/etc/passwd", "--limit", "1")
     assert rc == 2 and "/etc/passwd is not an O2P2 checkpoint" in log and "Traceback" not in log, log
+
+
+# -- training pairs from the planner's own builds (experiments/planner_pairs.py) -----------------
+def small_collection(out, **kw):
+    from experiments import planner_pairs as pp
+    cfg = pp.CollectConfig(checkpoint=str(ROOT / "results/o2p2_medium.pt"), out=str(out), goals=2, min_blocks=6,
+                           max_blocks=6, iters=1, samples=30, elites=1, goals_per_shard=1, workers=1, **kw)
+    return pp, cfg, pp.collect(cfg)
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    return small_collection(tmp_path_factory.mktemp("pp") / "planner")
+
+
+def test_a_tiny_collection_writes_a_dataset_that_trains_with_six_objects_a_scene(collected, tmp_path):
+    import train
+    pp, cfg, summary = collected
+    d = data.load_dataset(cfg.out)
+    n_obj = d["valid"].sum(1)
+    assert d["valid"].shape[1] == pp.K_MAX and summary["pairs"] == len(d["I0"])
+    assert n_obj.max() == 6 and set(np.unique(d["kind"])) == {0, 1, 2}  # chosen, elite, expert; a 6-block goal's last step
+    assert (d["shape"][~d["valid"]] == -1).all()  # padding past each scene's objects
+    # the planner's scenes, more than five blocks, train at tiny size (K padded per batch)
+    run_cfg = train.TrainConfig(data=cfg.out, out=str(tmp_path / "run"), heldout=4, D=16, percept_width=4,
+                                physics_hidden=16, render_width=4, batch=8, steps=3, minutes=0, vgg="none", eval_every=3,
+                                threads=1, warmup=1)
+    metrics = train.train(run_cfg)
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert saved["step"] == 3 and np.isfinite(metrics["mse_I1"]) and metrics["mse_I1"] < 1
+
+
+def test_the_expert_pair_lands_on_its_goal_block_at_every_step_of_a_correct_build():
+    from experiments import planner_pairs as pp
+    goal = data.random_goal(np.random.default_rng([5, 31, 0]), 5)["blocks"]
+    world, aimed = data.World(pp.K_MAX), []
+    while (k := pp.expert_next(goal, aimed, prefer=-1)) is not None:
+        p = data.drop_pair(world, [goal[j] for j in aimed], plan.action_block(data.true_action(goal[k])))
+        assert np.abs(p["S1"][0].pos - goal[k].pos).max() < 0.1, (k, aimed)
+        aimed.append(k)
+    assert sorted(aimed) == list(range(len(goal)))
+
+
+def test_an_interrupted_collection_resumes_and_another_model_size_is_refused_by_name(collected, tmp_path):
+    pp, cfg, summary = collected
+    folder = tmp_path / "again"
+    meta = json.loads((Path(cfg.out) / "config.json").read_text())
+    folder.mkdir()
+    (folder / "shard_00000.npz").write_bytes((Path(cfg.out) / "shard_00000.npz").read_bytes())
+    first = meta["stats"]["0"]
+    util.write_json(folder / "config.json", dict(meta, files=["shard_00000.npz"], n=first["pairs"], stats={"0": first}))
+    _, _, again = small_collection(folder)  # shard 1 is made again, shard 0 is kept
+    assert again["pairs"] == summary["pairs"]
+    a, b = data.load_dataset(cfg.out), data.load_dataset(folder)
+    assert all(np.array_equal(a[k], b[k]) for k in a)  # a build depends on its seeds alone
+    util.write_json(folder / "config.json", dict(meta, model_config=dict(meta["model_config"], D=64)))
+    with pytest.raises(util.UserError, match=r"size .*'D': 64.* is of size .*'D': 128"):
+        small_collection(folder)
+
+
+def test_replay_turns_each_recorded_step_into_a_pair_and_prints_the_three_cells(tmp_path):
+    from experiments import planner_pairs as pp
+    steps = [dict(shape="cube", x=0.0, y=-0.2, z=z, yaw=0.0, rgb=[1.0, 0.2, 0.2], d=0.0, goal_object=i)
+             for i, z in enumerate((-0.1, 1.5))]  # a cube on the floor, then one dropped 0.8 onto it
+    util.write_json(tmp_path / "set" / "0.json", dict(actions=steps))
+    lines = pp.replay(pp.CollectConfig(checkpoint=str(ROOT / "results/o2p2_medium.pt"), replay=str(tmp_path), reference=3))
+    assert lines[0].startswith(f"replay {tmp_path}  pairs 2  mse_I1 ") and "> 5 objects 0" in lines[0]
+    assert "falls > 0.2 1  mse_I1" in lines[0]  # the second cube falls 0.8 - 0.0 onto the first
+    assert lines[1].startswith("training sampling (3 pairs, seed 99)  pairs 3  mse_I1 ")
