@@ -13,6 +13,11 @@ The search's own randomness moves the count by several goals (a model that built
 with seed 0 built 18 and 21 with seeds 1 and 2), so compare candidates over ``--seeds 0,1,2``: a last line then gives
 ``validation CKPT  mean m/60 over seeds 0,1,2 (a/60, b/60, c/60)``.
 
+The test split, goals 30-49 of the same sets, which no choice here has used, is built the same way
+at the paper's budget with the per-goal search, once, to report and never to choose:
+
+    python -m experiments.validate results/o2p2_medium.pt --first 30 --iters 5 --samples 1000 --search per-goal --out runs/test_split
+
 ``order-error builds`` counts builds with a step aimed at a goal block whose support no earlier step
 aimed at (experiments/closed_loop.py).  The lines are also appended to OUT/validation.jsonl.  The
 checkpoints are the positional arguments; each is read before anything is built, and a file that
@@ -53,6 +58,8 @@ class ValidateConfig:
     "torch CPU threads"
     seeds: str = "0"
     "search seeds, comma-separated: goal j is planned with numpy Generator([seed, j]) once per seed, and a last line gives the mean"
+    search: str = "cem"
+    "plan.py's --search, the same for every candidate (the test split, goals 30-49, is built with per-goal at 5 x 1000)"
 
 
 def validation_goals(cfg: ValidateConfig) -> Path:
@@ -75,7 +82,7 @@ def validate(cfg: ValidateConfig, checkpoint: str, seed: int = 0) -> dict:
     out = Path(cfg.out) / (name + (f"_seed{seed}" if seed else ""))
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
-                   threads=cfg.threads, seed=seed, search="cem")  # fixed, so candidates compare
+                   threads=cfg.threads, seed=seed, search=cfg.search)  # fixed, so candidates compare
     summary = plan.run(pcfg, quiet=True)
     s = closed_loop.shares(closed_loop.load_records(out))
     res = dict(checkpoint=checkpoint, built=summary["n_success"], n=summary["n"],
