@@ -83,7 +83,7 @@ class CollectConfig:
     replay: str = ""
     "instead of collecting: a plan.py output folder whose builds are replayed as pairs, and the model's error printed"
     reference: int = 300
-    "--replay: pairs of the training sampling (data.sample_pair, seed 99) to compare with"
+    "--replay: pairs of the training sampling (data.sample_pair, seed 99) to compare with (0: none)"
 
 
 PRESETS = {"tiny": dict(checkpoint="runs/tiny/ckpt.pt", goals=2, max_blocks=4, iters=2, samples=60,
@@ -315,16 +315,20 @@ def replay(cfg: CollectConfig) -> list[str]:
     torch.set_num_threads(cfg.threads)
     model = train.load_model(cfg.checkpoint)
     world = data.World(K_MAX)
-    lines = [error_line(model, arrays_of(replay_pairs(load_records(cfg.replay), world)), f"replay {cfg.replay}")]
-    ref = []
-    for i in range(cfg.reference):
-        p = data.sample_pair(world, np.random.default_rng([99, i]))
-        q = data.pad_pair(p, K_MAX)
-        q["moved"] = np.float32(held_moved(p))
-        ref.append(q)
-    lines.append(error_line(model, arrays_of(ref), f"training sampling ({cfg.reference} pairs, seed 99)"))
-    for text in lines:
-        print(text)
+    steps = replay_pairs(load_records(cfg.replay), world)
+    if not steps:
+        raise UserError(f"the build records under {cfg.replay} hold no actions to replay")
+    lines = [error_line(model, arrays_of(steps), f"replay {cfg.replay}")]
+    print(lines[-1])
+    if cfg.reference > 0:  # the training sampling, for comparison
+        ref = []
+        for i in range(cfg.reference):
+            p = data.sample_pair(world, np.random.default_rng([99, i]))
+            q = data.pad_pair(p, K_MAX)
+            q["moved"] = np.float32(held_moved(p))
+            ref.append(q)
+        lines.append(error_line(model, arrays_of(ref), f"training sampling ({cfg.reference} pairs, seed 99)"))
+        print(lines[-1])
     return lines
 
 
