@@ -71,7 +71,7 @@ if not os.environ.get("MUJOCO_GL"):  # must happen before `import mujoco`
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from util import Progress, UserError, atomic_write, cli, image_grid, main_guard, read_png, write_json, write_png  # noqa: E402  (the shared toolbox, util.py)
+from util import Progress, UserError, atomic_write, cli, image_grid, main_guard, read_png, worker_map, write_json, write_png  # noqa: E402  (the shared toolbox, util.py)
 
 # The shapes.  "tetrahedron" is the data's name, kept because the goal json files use it; the
 # paper calls it "triangle" (accepted as an alias); and it is in fact a square pyramid, a 0.8 x 0.8
@@ -662,17 +662,10 @@ def generate(cfg: DataConfig) -> None:
         print(f"resuming: {done} of {cfg.n} pairs already in {out}")
     prog = Progress(cfg.n, start=done, unit="pairs", name="pairs")
     t0, steps = time.time(), 0
-    if cfg.workers == 1:
-        results = map(_gen_shard, todo)
-    else:
-        import multiprocessing as mp
-        pool = mp.get_context("spawn").Pool(cfg.workers)
-        results = pool.imap_unordered(_gen_shard, todo)
-    for _, n, s in results:
-        done, steps = done + n, steps + s
-        prog.update(done, force=done == cfg.n, shards=f"{len(list(out.glob('shard_*.npz')))}/{len(shard_paths(cfg))}")
-    if cfg.workers > 1:
-        pool.close()
+    with worker_map(_gen_shard, todo, cfg.workers) as results:
+        for _, n, s in results:
+            done, steps = done + n, steps + s
+            prog.update(done, force=done == cfg.n, shards=f"{len(list(out.glob('shard_*.npz')))}/{len(shard_paths(cfg))}")
     dt = time.time() - t0
     if todo:
         n_new = sum(min(cfg.shard, cfg.n - i * cfg.shard) for _, _, i, _ in todo)

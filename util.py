@@ -303,3 +303,18 @@ def line_plot(series: dict[str, tuple[list, list]], w: int = 480, h: int = 240, 
             for t in np.linspace(0, 1, int(max(abs(x1 - x0), abs(y1 - y0))) + 2):
                 img[int(round(y0 + t * (y1 - y0))), int(round(x0 + t * (x1 - x0)))] = c
     return img
+
+
+@contextmanager
+def worker_map(fn, items, workers: int):
+    """``fn`` over ``items``: in this process for one worker, else in ``workers`` spawned processes
+    (results in the order they finish).  Use as ``with worker_map(...) as results: for r in results``."""
+    if workers == 1:
+        yield map(fn, items)
+        return
+    import multiprocessing as mp
+    pool = mp.get_context("spawn").Pool(workers)
+    try:
+        yield pool.imap_unordered(fn, items)
+    finally:
+        pool.close()

@@ -246,21 +246,14 @@ def collect(cfg: CollectConfig) -> dict:
     util.write_json(meta_path, meta)
     prog = util.Progress(n_shards, start=n_shards - len(todo), unit="shards", every=10.0, name="shards")
     t0, new = time.time(), 0
-    if cfg.workers == 1:
-        results = map(_collect_shard, todo)
-    else:
-        import multiprocessing as mp
-        pool = mp.get_context("spawn").Pool(cfg.workers)
-        results = pool.imap_unordered(_collect_shard, todo)
-    for s, n, sec, st in results:
-        new += n
-        meta["files"] = sorted(meta["files"] + [f"shard_{s:05d}.npz"])
-        meta["n"] += n
-        meta["stats"][str(s)] = dict(pairs=n, seconds=round(sec, 1), **st)
-        util.write_json(meta_path, meta)  # atomic: the shard is listed only once it is on disk
-        prog.update(len(meta["files"]), force=True, pairs=meta["n"], rate=f"{new / (time.time() - t0) * 3600:.0f}/h")
-    if cfg.workers > 1:
-        pool.close()
+    with util.worker_map(_collect_shard, todo, cfg.workers) as results:
+        for s, n, sec, st in results:
+            new += n
+            meta["files"] = sorted(meta["files"] + [f"shard_{s:05d}.npz"])
+            meta["n"] += n
+            meta["stats"][str(s)] = dict(pairs=n, seconds=round(sec, 1), **st)
+            util.write_json(meta_path, meta)  # atomic: the shard is listed only once it is on disk
+            prog.update(len(meta["files"]), force=True, pairs=meta["n"], rate=f"{new / (time.time() - t0) * 3600:.0f}/h")
     st = list(meta["stats"].values())
     n = max(meta["n"], 1)
     summary = dict(pairs=meta["n"], builds=cfg.goals, built=sum(x["built"] for x in st),
