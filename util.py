@@ -279,29 +279,71 @@ def image_grid(rows: list[list[np.ndarray]], pad: int = 2) -> np.ndarray:
     return out
 
 
-def line_plot(series: dict[str, tuple[list, list]], w: int = 480, h: int = 240, log: bool = True) -> np.ndarray:
-    """A minimal line plot (numpy only): each series (xs, ys) a coloured polyline on a white
-    canvas, x shared across series, log-scaled y.  No axes text; the caption goes in the README.
+# A 3x5 bitmap font, so that figures carry their own legend and axis ranges (no plotting library).
+_GLYPHS = dict(zip("0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZ.-_:/%+ ", """
+111101101101111 010110010010111 111001111100111 111001111001111 101101111001001 111100111001111
+111100111101111 111001001001001 111101111101111 111101111001111 010101111101101 110101110101110
+011100100100011 110101101101110 111100110100111 111100110100100 011100101101011 101101111101101
+111010010010111 001001001101010 101101110101101 100100100100111 101111111101101 110101101101101
+010101101101010 110101110100100 010101101110011 110101110101101 011100010001110 111010010010010
+101101101101111 101101101101010 101101111111101 101101010101101 101101010010010 111001010100111
+000000000000010 000000111000000 000000000000111 000010000010000 001001010100100 101001010100101
+000010111010000 000000000000000""".split()))
 
-    >>> line_plot({"a": ([0, 1, 2], [1.0, 0.5, 0.1])}, w=8, h=4).shape
-    (4, 8, 3)
+
+def draw_text(img: np.ndarray, text: str, x: int, y: int, colour=(0, 0, 0), scale: int = 2) -> int:
+    """Write ``text`` (digits, letters as capitals, ``.-_:/%+``) into img with its top-left corner at
+    (x, y); characters that fall outside are clipped.  Returns the x just past the text.
+
+    >>> img = np.full((10, 8, 3), 255, np.uint8)
+    >>> draw_text(img, "1", 0, 0), int((img[..., 0] == 0).sum())   # "1" lights 8 of its 15 cells, 2x2 pixels each
+    (8, 32)
+    """
+    for ch in text.upper():
+        bits = _GLYPHS.get(ch, _GLYPHS[" "])
+        for i, b in enumerate(bits):
+            if b == "1":
+                r, c = y + (i // 3) * scale, x + (i % 3) * scale
+                img[max(r, 0):max(r + scale, 0), max(c, 0):max(c + scale, 0)] = colour
+        x += 4 * scale
+    return x
+
+
+def line_plot(series: dict[str, tuple[list, list]], w: int = 480, h: int = 240, log: bool = True) -> np.ndarray:
+    """A minimal line plot (numpy only): each series (xs, ys) a coloured polyline on a white canvas,
+    x shared across series, y log-scaled (``log``) or linear.  The legend (each name in its colour)
+    is written above the plot, the y range at the left edge and the x range along the bottom.
+
+    >>> img = line_plot({"a": ([0, 1, 2], [1.0, 0.5, 0.1])}, w=160, h=80)
+    >>> img.shape, bool((img[..., 0] == 31).any())   # the first colour, (31, 119, 180), is drawn
+    ((80, 160, 3), True)
     """
     img = np.full((h, w, 3), 255, np.uint8)
     colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14)]
-    series = [(np.asarray(x, float), np.log10(np.maximum(y, 1e-8)) if log else np.asarray(y, float))
-              for x, y in series.values() if len(y)]
-    if not series:
+    named = [(k, np.asarray(x, float), np.log10(np.maximum(y, 1e-8)) if log else np.asarray(y, float))
+             for k, (x, y) in series.items() if len(y)]
+    if not named:
         return img
-    x_lo, x_hi = min(x.min() for x, _ in series), max(x.max() for x, _ in series)
-    lo, hi = min(v.min() for _, v in series), max(v.max() for _, v in series)
-    for y in np.linspace(0, h - 1, 5).astype(int):
-        img[y, :] = 230
-    for (x, v), c in zip(series, colours):
-        xs = (x - x_lo) / max(x_hi - x_lo, 1e-9) * (w - 1)
-        ys = (h - 1) - (v - lo) / max(hi - lo, 1e-9) * (h - 1)
+    L, R, T, B = 44, 4, 16, 14  # margins: legend above, y labels left, x labels below
+    pw, ph = w - L - R, h - T - B
+    x_lo, x_hi = min(x.min() for _, x, _ in named), max(x.max() for _, x, _ in named)
+    lo, hi = min(v.min() for _, _, v in named), max(v.max() for _, _, v in named)
+    for y in np.linspace(T, T + ph - 1, 5).astype(int):
+        img[y, L:L + pw] = 230
+    for (_, x, v), c in zip(named, colours):
+        xs = L + (x - x_lo) / max(x_hi - x_lo, 1e-9) * (pw - 1)
+        ys = T + (ph - 1) - (v - lo) / max(hi - lo, 1e-9) * (ph - 1)
         for x0, y0, x1, y1 in zip(xs[:-1], ys[:-1], xs[1:], ys[1:]):
             for t in np.linspace(0, 1, int(max(abs(x1 - x0), abs(y1 - y0))) + 2):
                 img[int(round(y0 + t * (y1 - y0))), int(round(x0 + t * (x1 - x0)))] = c
+    fmt = lambda v: f"{10 ** v if log else v:.3g}"
+    draw_text(img, fmt(hi), 1, T, scale=1)
+    draw_text(img, fmt(lo), 1, T + ph - 5, scale=1)
+    draw_text(img, f"{x_lo:g}", L, h - 11)
+    draw_text(img, f"{x_hi:g}", w - R - 4 * 2 * len(f"{x_hi:g}"), h - 11)
+    x = L + 6
+    for (k, _, _), c in zip(named, colours):
+        x = draw_text(img, k, x, 3, c) + 8
     return img
 
 
