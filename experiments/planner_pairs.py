@@ -179,12 +179,12 @@ def plan_config(cfg: CollectConfig, i: int) -> plan.PlanConfig:
 def goal_of(cfg: CollectConfig, i: int) -> dict:
     rng = np.random.default_rng([cfg.seed, 31, i])
     n = int(rng.integers(cfg.min_blocks, cfg.max_blocks + 1))
-    for tries in range(12):  # a dead end: another draw, and every third one a block fewer
+    for tries in range(max(12, 3 * (n - cfg.min_blocks + 1))):  # a dead end: another draw, every third a block fewer
         try:
             return dict(data.random_goal(rng, max(n - tries // 3, cfg.min_blocks)), id=f"random{i}")
         except UserError:
             continue
-    raise UserError(f"no stable structure of {n} blocks for goal {i}")
+    raise UserError(f"no stable structure of {cfg.min_blocks}-{n} blocks for goal {i}: try another --seed")
 
 
 def _collect_shard(args) -> tuple[int, int, float, dict]:
