@@ -293,6 +293,25 @@ def test_the_expert_pair_lands_on_its_goal_block_at_every_step_of_a_correct_buil
     assert sorted(aimed) == list(range(len(goal)))
 
 
+def test_a_goal_that_hits_dead_ends_is_drawn_with_fewer_blocks_down_to_the_minimum(monkeypatch):
+    from experiments import planner_pairs as pp
+    asked = []
+
+    def random_goal(rng, n):  # only structures of at most 3 blocks can be made
+        asked.append(n)
+        if n > 3:
+            raise util.UserError("dead end")
+        return dict(id="random", blocks=[None] * n)
+
+    monkeypatch.setattr(data, "random_goal", random_goal)
+    goal = pp.goal_of(pp.CollectConfig(min_blocks=3, max_blocks=9, seed=0), 2)  # goal 2 of seed 0 draws 9 blocks
+    assert len(goal["blocks"]) == 3 and goal["id"] == "random2"
+    assert asked == [9, 9, 9, 8, 8, 8, 7, 7, 7, 6, 6, 6, 5, 5, 5, 4, 4, 4, 3]  # three draws, then a block fewer
+    monkeypatch.setattr(data, "random_goal", lambda rng, n: random_goal(rng, 99))
+    with pytest.raises(util.UserError, match="try another --seed"):
+        pp.goal_of(pp.CollectConfig(min_blocks=3, max_blocks=9, seed=0), 2)
+
+
 def test_an_interrupted_collection_resumes_and_another_model_size_is_refused_by_name(collected, tmp_path):
     pp, cfg, summary = collected
     folder = tmp_path / "again"
