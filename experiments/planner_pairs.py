@@ -132,6 +132,14 @@ def held_moved(p: dict) -> float:
     return float(np.linalg.norm(p["S1"][0].pos - p["S0"][0].pos))
 
 
+def stored(p: dict, **extra) -> dict:
+    """A pair as the shards store it: padded to K_MAX objects, with ``extra`` fields and ``moved``."""
+    q = data.pad_pair(p, K_MAX)
+    q.update(extra)
+    q["moved"] = np.float32(held_moved(p))
+    return q
+
+
 def build_pairs(ep: plan.Episode, world: data.World, elites: int) -> list[dict]:
     """Run one build (``ep.run``) and return its padded pairs, each with ``kind``, ``step``, ``moved``."""
     goal = ep.goal["blocks"]
@@ -146,9 +154,7 @@ def build_pairs(ep: plan.Episode, world: data.World, elites: int) -> list[dict]:
             held.append((2, data.true_action(goal[k])))
         for kind, a in held:
             p = data.drop_pair(world, before, plan.action_block(a))
-            q = data.pad_pair(p, K_MAX)
-            q.update(kind=np.int8(kind), step=np.int16(len(aimed)), moved=np.float32(held_moved(p)))
-            pairs.append(q)
+            pairs.append(stored(p, kind=np.int8(kind), step=np.int16(len(aimed))))
         state["before"], state["aimed"] = list(ep.placed), aimed + [step["goal_object"]]
 
     ep.run(on_step=on_step)
@@ -278,9 +284,7 @@ def replay_pairs(records: list[dict], world: data.World) -> list[dict]:
         for a in r["actions"]:
             act = np.array([data.SHAPES.index(a["shape"]), a["x"], a["y"], a["z"], a["yaw"], *a["rgb"]])
             p = data.drop_pair(world, placed, plan.action_block(act))
-            q = data.pad_pair(p, K_MAX)
-            q["moved"] = np.float32(held_moved(p))
-            out.append(q)
+            out.append(stored(p))
             placed = list(p["S1"][1:]) + [p["S1"][0]]  # World.drop's order: the placed blocks, then the new one
     return out
 
@@ -314,12 +318,7 @@ def replay(cfg: CollectConfig) -> list[str]:
     lines = [error_line(model, arrays_of(steps), f"replay {cfg.replay}")]
     print(lines[-1])
     if cfg.reference > 0:  # the training sampling, for comparison
-        ref = []
-        for i in range(cfg.reference):
-            p = data.sample_pair(world, np.random.default_rng([99, i]))
-            q = data.pad_pair(p, K_MAX)
-            q["moved"] = np.float32(held_moved(p))
-            ref.append(q)
+        ref = [stored(data.sample_pair(world, np.random.default_rng([99, i]))) for i in range(cfg.reference)]
         lines.append(error_line(model, arrays_of(ref), f"training sampling ({cfg.reference} pairs, seed 99)"))
         print(lines[-1])
     return lines
