@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import colorsys
 import dataclasses
+import importlib.util
 import json
 import os
 import time
@@ -68,6 +69,8 @@ from pathlib import Path
 
 if not os.environ.get("MUJOCO_GL"):  # must happen before `import mujoco`
     os.environ["MUJOCO_GL"] = "egl"  # headless GPU-less GL; "osmesa" is the fallback
+if importlib.util.find_spec("triton"):  # torch's CUDA build: triton before any GL context, else it binds to Mesa's LLVM and segfaults (NOTES 18)
+    import triton  # noqa: F401,E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 

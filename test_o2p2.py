@@ -50,6 +50,17 @@ def test_dropped_block_rests_on_floor_then_on_block():
     assert min((c.dist for c in w.data.contact[:w.data.ncon]), default=0) > -0.01  # nothing inside anything
 
 
+@pytest.mark.skipif(__import__("importlib.util").util.find_spec("triton") is None,
+                    reason="no triton: torch's CPU build (the crash needs the CUDA build's triton beside Mesa's llvmpipe)")
+def test_a_render_then_an_optimizer_and_triton_do_not_crash():
+    """torch's CUDA build: a MuJoCo EGL frame, then torch.optim.Adam (which imports torch._dynamo and triton),
+    segfaulted (exit 139) until data.py loaded triton before the first GL context (results/NOTES.md section 18)."""
+    code = ("import data, torch; w = data.World(1); w.reset([data.Block('cube', [0, 0, 0])]); img = w.render(); "
+            "torch.optim.Adam(torch.nn.Linear(2, 2).parameters()); import triton; print('ok', img.shape)")
+    rc, log = run("-c", code)
+    assert rc == 0 and "ok (64, 64, 3)" in log, (rc, log[-2000:])
+
+
 def test_held_block_does_not_move_until_released():
     w = World(2)
     w.reset([Block("tetrahedron", [1.2, -0.2, 1.5], data.yaw_quat(0.7)), Block("cube", [0.0, -0.2, -0.1])])
