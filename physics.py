@@ -10,8 +10,9 @@ every ordered pair, both MLPs with two hidden layers (512 at paper size, ReLU). 
 prediction of the *steady state* after simulating physics indefinitely, not a rollout.
 
 Batched over scenes with a variable number of objects: O is padded to N objects and ``valid``
-(B, N) says which are real.  Padded objects take part in no sum and are returned unchanged, so
-they change nothing.  The sum over j makes f_physics permutation-equivariant.
+(B, N) says which are real.  Padded objects take part in no sum (picked out with torch.where, so
+even inf or NaN there stays out: a 0/1 mask would make inf * 0 = nan) and are returned unchanged,
+so whatever a padded slot holds changes nothing.  The sum over j makes f_physics permutation-equivariant.
 
 Letters: B scenes, N objects per scene (padded), D object size, Hd hidden size.
 """
@@ -63,7 +64,7 @@ class Physics(nn.Module):
         pair = self.f_interact(torch.cat([o_k, o_j], -1))  # (B, N, N, D) = f_interact(o_k, o_j)
         not_self = ~torch.eye(N, dtype=torch.bool, device=O.device)  # j != k
         w = (valid.unsqueeze(2) & valid.unsqueeze(1) & not_self).unsqueeze(-1)  # (B, N, N, 1)
-        O_bar = self.f_trans(O) + (pair * w).sum(2) + O  # o_bar_k = f_trans(o_k) + sum_{j!=k} f_interact(o_k, o_j) + o_k
+        O_bar = self.f_trans(O) + torch.where(w, pair, 0.0).sum(2) + O  # o_bar_k = f_trans(o_k) + sum_{j!=k} f_interact(o_k, o_j) + o_k
         return torch.where(valid.unsqueeze(-1), O_bar, O)  # padded objects pass through untouched
 
     def first(self, O: torch.Tensor) -> torch.Tensor:

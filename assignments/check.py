@@ -6,11 +6,13 @@
     python -m assignments.check                  # exercises 1-5, then the wiring of exercise 6
 
 Exit status 0 when every checked exercise passes, 1 otherwise.  The checkers run on the CPU with one
-thread; each command takes about 3 s on 2 cores, mostly importing torch (CHECKS below, README.md).
+thread.  Each prints the time its checks took; most of a command's time is importing torch and
+MuJoCo (README.md has measured times).
 """
 from __future__ import annotations
 
 import argparse
+import ast
 import importlib
 import importlib.util
 import math
@@ -74,6 +76,11 @@ def forbid(obj, name: str, msg: str, on: bool = True):
         setattr(obj, name, old)
 
 
+@contextmanager
+def _nothing():
+    yield
+
+
 def close(a, b, tol: float = 1e-5) -> bool:
     a, b = torch.as_tensor(a).double(), torch.as_tensor(b).double()
     return a.shape == b.shape and bool(torch.isfinite(a).all()) and bool(((a - b).abs() <= tol * (1 + b.abs())).all())
@@ -95,8 +102,90 @@ def shape_of(x, want: tuple, what: str) -> None:
 # ----------------------------------------------------------------------------------------------
 # Exercise 1: the pairwise physics sum
 # ----------------------------------------------------------------------------------------------
+LOOPS = {ast.For: "a for loop", ast.AsyncFor: "a for loop", ast.While: "a while loop", ast.ListComp: "a list comprehension",
+         ast.SetComp: "a set comprehension", ast.DictComp: "a dict comprehension", ast.GeneratorExp: "a generator expression"}
+BUILTINS = {"__import__", "exec", "eval", "compile", "open", "map", "filter"}  # called by bare name
+MODULES = {"importlib", "runpy", "imp"}  # imported or used as a module
+
+
+def _source_rules_1(path: Path) -> None:
+    """Exercise 1's rules that the file's text shows: no Python loop, no second copy of physics.py.
+
+    Simple rules on the syntax tree (docstrings and an ``if __name__ == "__main__":`` block aside).
+    A copy of the reference's code pasted into the file passes them: no checker can tell that from
+    a solution."""
+    tree = ast.parse(path.read_text(), str(path))
+    skip = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "__main__" in ast.unparse(node.test):
+            skip |= {id(x) for x in ast.walk(node)}
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body \
+                and isinstance(node.body[0], ast.Expr) and isinstance(node.body[0].value, ast.Constant):
+            skip.add(id(node.body[0].value))  # a docstring
+    copy = "do not load, read or run another copy of physics.py; write the sum with self.f_trans and self.f_interact"
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
+        at = f" ({path.name} line {getattr(node, 'lineno', '?')})"
+        if type(node) in LOOPS:
+            raise Fail(f"{LOOPS[type(node)]}{at}: no Python loop over scenes or objects; build all pairs at once with "
+                       "unsqueeze/expand and sum over j")
+        if isinstance(node, ast.Name) and node.id in BUILTINS:
+            raise Fail(f"{node.id}{at}: " + ("no Python loop over scenes or objects, map and filter included"
+                                             if node.id in ("map", "filter") else copy))
+        mods = ([a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
+                if isinstance(node, ast.ImportFrom) else [node.id] if isinstance(node, ast.Name) else [])
+        bad = [m for m in mods if m.split(".")[0] in MODULES]
+        if bad or (isinstance(node, ast.Attribute) and (node.attr in ("read_text", "read_bytes", "__code__")
+                                                       or (node.attr == "modules" and ast.unparse(node.value) == "sys"))):
+            raise Fail(f"{bad[0] if bad else ast.unparse(node)}{at}: {copy}")
+        if isinstance(node, ast.Attribute) and node.attr == "forward" and any(
+                w in ast.unparse(node.value) for w in ("Physics", "physics", "super")):
+            raise Fail(f"{ast.unparse(node)}{at}: call self.f_trans and self.f_interact yourself, "
+                       "not physics.Physics.forward")
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and "physics.py" in node.value:
+            raise Fail(f"the string {node.value!r}{at}: {copy}")
+
+
+@contextmanager
+def no_code_from(filename: str, msg: str):
+    """While inside, no function defined in ``filename`` may run (any copy of it: a second import,
+    a function taken before the checker started, super()).  Checked when the block ends."""
+    target, seen, old, paths = Path(filename).resolve(), [], sys.getprofile(), {}
+
+    def prof(frame, event, arg):
+        if event == "call" and not seen:
+            name = frame.f_code.co_filename
+            if name not in paths:
+                paths[name] = not name.startswith("<") and Path(name).resolve() == target
+            if paths[name]:
+                seen.append(frame.f_code.co_name)
+
+    sys.setprofile(prof)
+    try:
+        yield
+    finally:
+        sys.setprofile(old)
+    expect(not seen, f"{msg} (physics.py's {seen[0] if seen else ''} ran during your forward)")
+
+
+def _mlp_calls(f, O, valid) -> int:
+    """How many times f's MLP layers (f_trans, f_interact) run in one forward(O, valid)."""
+    n = [0]
+    count = lambda *a: n.__setitem__(0, n[0] + 1)
+    hooks = [m.register_forward_hook(count) for m in list(f.f_trans.modules()) + list(f.f_interact.modules())]
+    try:
+        call("Physics.forward", f, O, valid)
+    finally:
+        for h in hooks:
+            h.remove()
+    return n[0]
+
+
 def check_1(sol, reference: bool) -> list[str]:
     import physics
+    if not reference and getattr(sol, "__file__", None):
+        _source_rules_1(Path(sol.__file__))
     torch.manual_seed(0)
     D, hidden = 6, 16
     ref = physics.Physics(D, hidden)
@@ -109,7 +198,8 @@ def check_1(sol, reference: bool) -> list[str]:
     with torch.no_grad():
         want_all, want = ref(O), ref(O, valid)
         trans, self_pair = ref.f_trans(O), ref.f_interact(torch.cat([O, O], -1))
-    with forbid(physics.Physics, "forward", nope, on=not reference):
+    guard = no_code_from(physics.__file__, "your forward ran the reference's code: " + nope) if not reference else _nothing()
+    with forbid(physics.Physics, "forward", nope, on=not reference), guard:
         out_all = run(O, None)
         shape_of(out_all, (3, 4, D), "O_bar = forward(O, None)")
         expect(out_all.requires_grad, "O_bar has no graph (requires_grad is False): do not detach or use torch.no_grad")
@@ -131,19 +221,32 @@ def check_1(sol, reference: bool) -> list[str]:
                f"but {worst(out[pad], O[pad])} over the padded slots")
         expect(close(out[valid], want[valid]), f"with padding, the real objects differ from the reference "
                f"({worst(out[valid], want[valid])}): a padded o_j must not enter sum_j f_interact(o_k, o_j)")
-        O2 = O.clone()
-        O2[pad] = 100.0
-        out2 = run(O2, valid).detach()
-        expect(close(out2[valid], out[valid]), "writing 100 into the padded slots changed the real objects' O_bar "
-               f"({worst(out2[valid], out[valid])}): padded objects must change nothing")
+        for fill in (100.0, -1e4, "random", math.inf):  # garbage in the padded slots, inf included
+            O2 = O.clone()
+            O2[pad] = (torch.randn(O2[pad].shape, generator=torch.Generator().manual_seed(1)) * 1e4
+                       if fill == "random" else fill)
+            name = "random values of size ~1e4" if fill == "random" else f"{fill:g}"
+            out2 = run(O2, valid).detach()
+            hint = (": multiplying by a 0/1 mask makes inf * 0 = nan; pick the pairs with torch.where"
+                    if fill == math.inf else ": padded objects must change nothing")
+            expect(close(out2[valid], out[valid]), f"writing {name} into the padded slots changed the real objects' "
+                   f"O_bar ({worst(out2[valid], out[valid])}){hint}")
+            expect(torch.equal(out2[pad], O2[pad]), f"with {name} in the padded slots, they must come back unchanged "
+                   f"({worst(out2[pad], O2[pad])})")
         p = torch.tensor([2, 0, 3, 1])
         perm = run(O[:, p], valid[:, p]).detach()
         expect(close(perm, out[:, p]), f"not permutation-equivariant: f(O[:, p]) != f(O)[:, p] for p = {p.tolist()} "
                f"({worst(perm, out[:, p])})")
         solo = run(O[1:2], valid[1:2]).detach()
         expect(close(solo, out[1:2]), "a scene's O_bar depends on the other scenes of the batch: sum over objects, not scenes")
+        # Timing-free: a loop over scenes or objects runs the MLPs once per scene, object or pair
+        small = _mlp_calls(f, O, valid)
+        big = _mlp_calls(f, torch.randn(6, 8, D), torch.ones(6, 8, dtype=torch.bool))
+        expect(big == small, f"the MLPs' layers ran {small} times for 3 scenes of 4 objects and {big} times for 6 "
+               "scenes of 8: no Python loop over scenes or objects (one f_interact call on all pairs at once)")
     return ["matches physics.Physics on random weights", "one object", "padding ignored and passed through",
-            "permutation equivariance", "scenes independent"]
+            "garbage in padded slots (inf too) changes nothing", "permutation equivariance", "scenes independent",
+            "no loop (MLP calls independent of B and N)"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -285,8 +388,8 @@ def check_3(sol, reference: bool) -> list[str]:
 class Spy:
     """Wraps a CEM distribution and records every sample() and fit() (shared log)."""
 
-    def __init__(self, inner, log: list):
-        self.inner, self.log = inner, log
+    def __init__(self, inner, log: list, on_fit=lambda elite: None):
+        self.inner, self.log, self.on_fit = inner, log, on_fit
 
     def sample(self, rng, m):
         x = self.inner.sample(rng, m)
@@ -294,7 +397,8 @@ class Spy:
         return x
 
     def fit(self, elite):
-        out = Spy(self.inner.fit(np.asarray(elite)), self.log)
+        self.on_fit(np.asarray(elite))  # checked before fitting: a wrong elite can break the fit itself
+        out = Spy(self.inner.fit(np.asarray(elite)), self.log, self.on_fit)
         self.log.append(("fit", np.asarray(elite), out))
         return out
 
@@ -320,7 +424,18 @@ def _check_cem(sol, make_dist, cost, iters, samples, elite_frac, what) -> tuple[
         calls.append((np.asarray(x).copy(), c))
         return c
 
-    r = call("cem(...)", sol.cem, cost_fn, Spy(make_dist(), log), np.random.default_rng(0), iters, samples, elite_frac)
+    n_elite = max(2, int(round(elite_frac * samples)))
+
+    def on_fit(elite):
+        if len(elite) != n_elite:
+            hint = ("; CEM needs at least 2 elites to fit a spread: max(2, ...)" if len(elite) < 2 else
+                    "; that is int(elite_frac * samples), which truncates: round it"
+                    if len(elite) == int(elite_frac * samples) else "")
+            raise Fail(f"{what} (elite_frac {elite_frac:g} x {samples} samples = {elite_frac * samples:g}), round "
+                       f"{len(calls)}: fit got {len(elite)} elites, expected n_elite = max(2, int(round(elite_frac * "
+                       f"samples))) = {n_elite}{hint}")
+
+    r = call("cem(...)", sol.cem, cost_fn, Spy(make_dist(), log, on_fit), np.random.default_rng(0), iters, samples, elite_frac)
     expect(isinstance(r, dict) and {"x", "cost", "dist"} <= set(r), "cem should return a dict with keys x, cost, dist")
     expect(len(calls) == iters and all(len(x) == samples for x, _ in calls),
            f"{what}: cost_fn should be called once per round ({iters} rounds) with {samples} samples each; "
@@ -328,21 +443,58 @@ def _check_cem(sol, make_dist, cost, iters, samples, elite_frac, what) -> tuple[
     fits = [e for e in log if e[0] == "fit"]
     expect(len(fits) == iters, f"{what}: dist.fit should be called once per round ({iters}), after scoring it; "
            f"it was called {len(fits)} times")
-    n_elite = max(2, int(round(elite_frac * samples)))
     for t, ((x, c), (_, elite, _)) in enumerate(zip(calls, fits)):
-        expect(len(elite) == n_elite, f"{what}, round {t + 1}: fit got {len(elite)} elites, expected "
-               f"n_elite = max(2, int(round(elite_frac * samples))) = {n_elite}")
         got, want = np.sort(cost(elite)), np.sort(c)[:n_elite]
         if not np.allclose(got, want):
             hint = (": those are the highest-cost samples; CEM minimises, so the elite is the lowest cost"
                     if np.allclose(got, np.sort(c)[-n_elite:]) else ": the elite is the lowest-cost samples of this round")
             raise Fail(f"{what}, round {t + 1}: fit got the wrong elite{hint}")
     all_c = np.concatenate([c for _, c in calls])
+    expect(np.size(r["cost"]) == 1, f"{what}: the returned cost should be one number, got {_kind(r['cost'])}")
     expect(np.isclose(float(r["cost"]), all_c.min()), f"{what}: returned cost {float(r['cost']):.4g}, but the lowest "
            f"cost of all rounds is {all_c.min():.4g} (keep the best sample of every round, not just the last)")
+    expect(np.shape(r["x"]) == np.shape(calls[0][0][0]), f"{what}: the returned x should be one sample of shape "
+           f"{np.shape(calls[0][0][0])}, got {_kind(r['x'])}")
     expect(np.isclose(float(cost(np.asarray(r["x"])[None])[0]), all_c.min()), f"{what}: returned x does not have the returned cost")
     expect(r["dist"] is fits[-1][2], f"{what}: returned dist should be the one fitted to the last round's elite")
     return r, calls, fits
+
+
+def _kind(x) -> str:
+    """'a tensor of shape (6,)', 'a float', 'None': what a value is, for a message."""
+    if isinstance(x, (torch.Tensor, np.ndarray)):
+        return f"a {'tensor' if isinstance(x, torch.Tensor) else 'numpy array'} of shape {tuple(x.shape)}"
+    return "None" if x is None else f"a {type(x).__name__}"
+
+
+def _pair(res, M: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """nearest_goal's (d, g), checked: d (M,) float, g (M,) integer indices."""
+    expect(isinstance(res, (tuple, list)) and len(res) == 2, f"nearest_goal should return (d, g), got {_kind(res)}"
+           + (f" of length {len(res)}" if isinstance(res, (tuple, list)) else ""))
+    try:
+        d, g = (torch.as_tensor(np.asarray(v) if not isinstance(v, torch.Tensor) else v) for v in res)
+    except Exception:
+        raise Fail(f"nearest_goal should return (d, g) as tensors, got ({_kind(res[0])}, {_kind(res[1])})")
+    shape_of(d, (M,), f"d (M = {M})")
+    shape_of(g, (M,), f"g (M = {M})")
+    expect(not g.is_floating_point() and g.dtype != torch.bool,
+           f"g should be integer indices into O_goal (rows i), got dtype {g.dtype}")
+    return d, g
+
+
+def _chosen(res, A: int) -> tuple[np.ndarray, int, float]:
+    """choose's (a_m*, g_m*, d_m*), checked: an action (A,), an index, a number."""
+    expect(isinstance(res, (tuple, list)) and len(res) == 3, f"choose should return (a_star, g_star, d_star), got "
+           f"{_kind(res)}" + (f" of length {len(res)}" if isinstance(res, (tuple, list)) else ""))
+    num = lambda v: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v
+    a_s, g_s, d_s = (num(v) for v in res)
+    expect(np.size(a_s) == A, f"a_m* should be the chosen action, {A} numbers, got {_kind(res[0])}")
+    g_arr = np.asarray(g_s)
+    expect(np.size(g_s) == 1 and g_arr.dtype.kind in "iu", f"g_m* should be an index: the row number i of the goal "
+           f"object in O_goal (an int), got {_kind(res[1])}" + (" of dtype " + str(g_arr.dtype) if np.size(g_s) == 1 else
+                                                                 ": return g[m*], not the row O_goal[g[m*]]"))
+    expect(np.size(d_s) == 1, f"d_m* should be one distance (a float), got {_kind(res[2])}")
+    return np.asarray(a_s, float).reshape(-1), int(g_arr.reshape(-1)[0]), float(np.asarray(d_s, float).reshape(-1)[0])
 
 
 def check_4(sol, reference: bool) -> list[str]:
@@ -351,12 +503,7 @@ def check_4(sol, reference: bool) -> list[str]:
     # Lines 11-12 on a hand case: goals at (0, 0), (10, 0), (0, 10)
     O_goal = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]], dtype=torch.float64)
     o_bar = torch.tensor([[9.0, 1.0], [0.0, 9.5], [4.0, 4.0]], dtype=torch.float64)
-    res = call("nearest_goal(o_bar, O_goal)", sol.nearest_goal, o_bar, O_goal)
-    expect(isinstance(res, (tuple, list)) and len(res) == 2, "nearest_goal should return (d, g)")
-    d, g = (torch.as_tensor(v) for v in res)
-    shape_of(d, (3,), "d")
-    shape_of(g, (3,), "g")
-    expect(not g.is_floating_point(), f"g should be integer indices into O_goal, got dtype {g.dtype}")
+    d, g = _pair(call("nearest_goal(o_bar, O_goal)", sol.nearest_goal, o_bar, O_goal), 3)
     want_d, want_g = torch.tensor([2 ** 0.5, 0.5, 32 ** 0.5], dtype=torch.float64), torch.tensor([1, 2, 0])
     expect(torch.equal(g.long(), want_g), f"goals (0,0), (10,0), (0,10); o_bar (9,1), (0,9.5), (4,4): nearest goals "
            f"should be g = {want_g.tolist()}, got {g.tolist()}" + (" (that is the farthest: argmin, not argmax)"
@@ -367,27 +514,25 @@ def check_4(sol, reference: bool) -> list[str]:
                    f"{[round(float(v), 4) for v in d]}{hint}")
     gen = torch.Generator().manual_seed(0)
     o_bar, O_goal = torch.randn(40, 6, generator=gen), torch.randn(5, 6, generator=gen)
-    d, g = (torch.as_tensor(v) for v in call("nearest_goal", sol.nearest_goal, o_bar, O_goal))
+    d, g = _pair(call("nearest_goal", sol.nearest_goal, o_bar, O_goal), 40)
     rd, rg = ref.ex4.nearest_goal(o_bar, O_goal)
     expect(torch.equal(g.long(), rg) and close(d, rd, 1e-5), "on random vectors (M = 40, R = 5, D = 6) nearest_goal "
            f"differs from Algorithm 1 (plan.algorithm1): {int((g.long() != rg).sum())} goals wrong")
-    d1, g1 = (torch.as_tensor(v) for v in call("nearest_goal", sol.nearest_goal, o_bar[:1], O_goal[:1]))
+    d1, g1 = _pair(call("nearest_goal", sol.nearest_goal, o_bar[:1], O_goal[:1]), 1)
     expect(tuple(d1.shape) == (1,) and int(g1.reshape(-1)[0]) == 0, "with M = 1 and R = 1, d and g should have shape (1,) and g = [0]")
 
     # Line 14 on the hand case: d = (1.41, 0.5, 5.66) -> m* = 1, whose nearest goal is object 2
     O_goal = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]], dtype=torch.float64)
     o_bar = torch.tensor([[9.0, 1.0], [0.0, 9.5], [4.0, 4.0]], dtype=torch.float64)
     actions = np.array([[100.0, 1.0], [200.0, 2.0], [300.0, 3.0]])
-    res = call("choose(actions, o_bar, O_goal)", sol.choose, actions, o_bar, O_goal)
-    expect(isinstance(res, (tuple, list)) and len(res) == 3, "choose should return (a_star, g_star, d_star)")
-    a_s, g_s, d_s = res
+    a_s, g_s, d_s = _chosen(call("choose(actions, o_bar, O_goal)", sol.choose, actions, o_bar, O_goal), actions.shape[1])
     expect(np.allclose(np.asarray(a_s, float).reshape(-1), actions[1]), f"d_m = (1.41, 0.5, 5.66): m* = argmin_m d_m = 1, "
            f"so a_m* = {actions[1].tolist()}, got {np.asarray(a_s).tolist()}")
     expect(int(g_s) == 2 and abs(float(d_s) - 0.5) < 1e-6, f"a_m* = action 1 places its block nearest goal object 2 at "
            f"d = 0.5; got g_m* = {g_s}, d_m* = {float(d_s):.4g}")
     o_bar, O_goal = torch.randn(40, 6, generator=gen), torch.randn(5, 6, generator=gen)
     actions = np.random.default_rng(0).uniform(size=(40, 8))
-    a_s, g_s, d_s = call("choose", sol.choose, actions, o_bar, O_goal)
+    a_s, g_s, d_s = _chosen(call("choose", sol.choose, actions, o_bar, O_goal), actions.shape[1])
     ra, rg, rd = ref.ex4.choose(actions, o_bar, O_goal)
     expect(np.allclose(np.asarray(a_s, float).reshape(-1), ra) and int(g_s) == rg and abs(float(d_s) - rd) < 1e-5,
            "on random vectors choose differs from Algorithm 1 (plan.algorithm1)")
@@ -408,6 +553,8 @@ def check_4(sol, reference: bool) -> list[str]:
         expect(np.abs(np.asarray(mean).reshape(-1, 7)[0][[0, 1, 2, 5, 6]] - c[[0, 1, 2, 5, 6]]).max() < 0.1,
                "the last fitted distribution's mean is not near the minimum")
     _check_cem(sol, lambda: plan.ActionDist(np.zeros(7), np.ones(7)), quad, 1, 10, 0.5, "CEM with iters 1, 10 samples")
+    for frac in (0.27, 0.05):  # 2.7 elites round to 3 (int() gives 2); 0.5 rounds to 0, and max(2, .) makes it 2
+        _check_cem(sol, lambda: plan.ActionDist(np.zeros(7), np.ones(7)), quad, 2, 10, frac, "CEM with 10 samples")
     r, _, _ = _check_cem(sol, lambda: Scripted([np.array([[3.0], [0.0], [2.0], [5.0]]), np.array([[1.0], [4.0], [6.0], [7.0]]),
                                                 np.array([[8.0], [9.0], [1.5], [2.5]])]),
                          lambda x: x[:, 0] ** 2, 3, 4, 0.5, "CEM whose later rounds are worse")
@@ -524,14 +671,14 @@ def check_6(sol, reference: bool) -> list[str]:
 # ----------------------------------------------------------------------------------------------
 # The runner
 # ----------------------------------------------------------------------------------------------
-CHECKS = {  # n: (title, exercise file, checker, wall time of `python -m assignments.check n` on 2 busy cores)
-    1: ("Sec. 2.2  the pairwise physics sum", "ex1_physics.py", check_1, "3.5 s"),
-    2: ("Sec. 2.3  the heatmap composite", "ex2_composite.py", check_2, "2.7 s"),
-    3: ("Sec. 2.4  module-wise supervision", "ex3_supervision.py", check_3, "2.9 s"),
-    4: ("Sec. 2.5  Algorithm 1 lines 11-14 and CEM", "ex4_planning.py", check_4, "2.6 s"),
-    5: ("Sec. 3.2  the tower metric", "ex5_metric.py", check_5, "2.6 s"),
-    6: ("open-ended: physics or not (wiring only)", "ex6_ablation.py", check_6, "4.7 s"),
-}  # of which ~2.5 s is importing torch and MuJoCo; the checks themselves take 0.3-0.6 s
+CHECKS = {  # n: (title, exercise file, checker)
+    1: ("Sec. 2.2  the pairwise physics sum", "ex1_physics.py", check_1),
+    2: ("Sec. 2.3  the heatmap composite", "ex2_composite.py", check_2),
+    3: ("Sec. 2.4  module-wise supervision", "ex3_supervision.py", check_3),
+    4: ("Sec. 2.5  Algorithm 1 lines 11-14 and CEM", "ex4_planning.py", check_4),
+    5: ("Sec. 3.2  the tower metric", "ex5_metric.py", check_5),
+    6: ("open-ended: physics or not (wiring only)", "ex6_ablation.py", check_6),
+}
 
 
 def load(n: int, reference: bool = False, file: str | None = None):
@@ -559,9 +706,15 @@ def run(n: int, reference: bool = False, file: str | None = None) -> tuple[bool,
     t0 = time.perf_counter()
     try:
         passed = CHECKS[n][2](load(n, reference, file), reference)
-        ok, msg = True, f"{len(passed)} checks: " + ", ".join(passed)
+        ok, msg = True, f"{len(passed)} check{'' if len(passed) == 1 else 's'}: " + ", ".join(passed)
     except Fail as e:
         ok, msg = False, str(e)
+    except Exception as e:  # the checker choked on what the code returned: still a FAIL, in one line
+        line = [f.lineno for f in traceback.extract_tb(e.__traceback__) if Path(f.filename).resolve() == Path(__file__).resolve()]
+        text = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
+        ok, msg = False, (f"the checker could not use what your code returned ({type(e).__name__}"
+                          f"{': ' + text if text else ''}{f', check.py line {line[-1]}' if line else ''}{where(e)}): "
+                          "check the types and shapes your functions return against their docstrings")
     return ok, msg, time.perf_counter() - t0
 
 
@@ -582,10 +735,10 @@ def main(argv=None) -> int:
         p.error("--file needs one exercise number")
     all_ok = True
     for n in ns:
-        title, fname, _, expected = CHECKS[n]
+        title, fname, _ = CHECKS[n]
         ok, msg, dt = run(n, a.reference, a.file)
         src = "reference (the project's code)" if a.reference and n < 6 else (a.file or f"assignments/{fname}")
-        print(f"exercise {n}  {title}  [{src}]\n  {'PASS' if ok else 'FAIL'}  {msg}  (checks {dt:.2f} s; the command ~{expected} on 2 cores)")
+        print(f"exercise {n}  {title}  [{src}]\n  {'PASS' if ok else 'FAIL'}  {msg}  (checked in {dt:.2f} s)")
         all_ok &= ok
     if 6 in ns:
         print("  exercise 6 itself: python -m assignments.ex6_ablation (~8.5 min on 2 cores), then answer its "

@@ -11,7 +11,9 @@ Your job is ``forward``: the sum, batched over B scenes with a variable number o
 
 Scenes are padded to N objects; ``valid`` (B, N) says which objects are real.  A padded object
 takes part in no sum (neither as o_k nor as o_j) and is returned exactly as it came in, so that
-whatever a padded slot holds changes nothing.  ``valid=None`` means every object is real.
+whatever a padded slot holds (zeros, leftovers, 1e4, inf) changes nothing.  Mind inf: multiplying
+by a 0/1 mask makes inf * 0 = nan; torch.where picks without multiplying.  ``valid=None``: every
+object is real.
 
 Rules: no Python loop over scenes or objects (use broadcasting: ``unsqueeze``/``expand``); keep
 the graph (no ``torch.no_grad``, no ``.detach()``); do not call ``physics.Physics.forward``.

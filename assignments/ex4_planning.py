@@ -27,14 +27,15 @@ import plan  # noqa: F401  (read plan.ActionDist and the Algorithm 1 listing abo
 
 
 def nearest_goal(o_bar: torch.Tensor, O_goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Lines 11-12.  o_bar (M, D), O_goal (R, D) -> d (M,) float, g (M,) int64 (row of O_goal)."""
+    """Lines 11-12.  o_bar (M, D), O_goal (R, D) -> d (M,) float, g (M,) int64: g_m is the index i
+    of the nearest goal object, a row number of O_goal."""
     # YOUR CODE HERE
     raise NotImplementedError
 
 
 def choose(actions: np.ndarray, o_bar: torch.Tensor, O_goal: torch.Tensor) -> tuple[np.ndarray, int, float]:
     """Lines 11-14.  actions (M, A), o_bar (M, D) (row m is a_m's block), O_goal (R, D)
-    -> (a_m* (A,), g_m* (a row of O_goal), d_m*)."""
+    -> (a_m* (A,), g_m* (int: the index i of the goal object, not the row O_goal[i]), d_m* (float))."""
     # YOUR CODE HERE
     raise NotImplementedError
 
