@@ -70,6 +70,7 @@ RECT = SHAPES.index("horizontal_rectangle")
 #   12          Compute the corresponding distance d_m = ||o_{g_m}^goal - o_bar||_2
 #   13      end for
 #   14      Select action a_m* with the minimal distance to its nearest goal object: m* = argmin_m d_m
+#           (--order bottom-up, beyond the paper: only among the lowest goal objects left; ``line14_order``)
 #   15      Execute action a_m* and remove object g_m* from the goal: O_goal = O_goal \ {o_{g_m*}^goal}
 #   16  end while
 #
@@ -79,7 +80,7 @@ RECT = SHAPES.index("horizontal_rectangle")
 # shares the same budget), and line 14 takes the best action of every sample drawn (the paper does
 # not say which round's samples line 14 sees; README, Differences from the paper).
 def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, search, on_step=None, *,
-               embed=None, extra_cost=None) -> list[dict]:
+               embed=None, extra_cost=None, order=None, choose=None) -> list[dict]:
     """Algorithm 1 of the paper, line by line.  Every input is a function, so one loop serves all
     four methods (``Episode`` makes them for each):
 
@@ -95,7 +96,7 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
                     search); either way every draw is recorded for line 14
     on_step         optional callback with each step's record
 
-    Two optional hooks, for variants of the paper's algorithm (None, the default, is the paper's):
+    Four optional hooks, for variants of the paper's algorithm (None, the default, is the paper's):
 
     embed           actions (M, 8) numpy -> o_m torch (M, 1, D): replaces lines 6-8's
                     f_percept(observe(a)) (``observe`` is then not called), e.g. an embedder of
@@ -104,6 +105,12 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
     extra_cost      (actions (M, 8), o_m (M, D), o_bar (M, D), goal_index (M,) numpy ints into the
                     original S_goal / O_goal rows) -> torch or numpy (M,): added to d_m before line
                     14 (so CEM minimises the sum as well; the Sawyer's pixel terms, sawyer_sim.py)
+    order           (remaining (list of O_goal rows), O_goal (N, D), O_curr (n, D)) -> the rows that
+                    may go next (``line14_order``, --order bottom-up or support): lines 11-14 look only
+                    at those (None: all of them, the paper's greedy line 14)
+    choose          (a_all (M', 8), d_all (M',), g_all (M',), rescore, O_goal) -> m*: line 14 over every
+                    sample scored, where rescore(a (R, 8)) -> (o_m, o_bar) (R, D) runs lines 6-10 again
+                    (``model_choice``, --order model; None: m* = argmin_m d_m)
 
     Returns one record per executed action: the action, its cost d (d_m*, plus extra_cost), the
     goal object removed, and all the samples scored for it with their costs.
@@ -114,12 +121,13 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
     while remaining:  # 2: while O_goal is nonempty
         S_curr = segment_placed()  # 3: segment the objects already placed   (n, ...)
         O_curr = percept(S_curr[None])[0]  # 8 (its S_curr part), encoded once per step   (n, D)
-        O_left = O_goal[remaining]  # (R, D)
+        eligible = list(remaining if order is None else order(list(remaining), O_goal, O_curr))  # 14 (--order): who may go next
+        O_left = O_goal[eligible]  # (R, D)
         scored = []  # every (a_m, d_m, g_m) of this step
 
         def cost_fn(a, r=None):  # 4: for m = 1..M, all M at once; a (M, 8) drawn by `search` (5)
             o_m, o_bar, d_m, g_m = score_actions(a, observe, percept, physics_new, O_curr, O_left, embed)  # 6-12
-            goal_index = np.asarray(remaining)[g_m.numpy()]  # (M,) rows of the original O_goal
+            goal_index = np.asarray(eligible)[g_m.numpy()]  # (M,) rows of the original O_goal
             d = d_m.numpy()
             if extra_cost is not None:
                 d = d + np.asarray(torch.as_tensor(extra_cost(a, o_m, o_bar, goal_index)).double())
@@ -128,18 +136,22 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
                 return d
             d_r = (o_bar.double() - O_left[r].double()).norm(dim=1).numpy()  # ||o_r^goal - o_bar||_2, goal r alone
             if extra_cost is not None:
-                d_r = d_r + np.asarray(torch.as_tensor(extra_cost(a, o_m, o_bar, np.full(len(a), remaining[r]))).double())
+                d_r = d_r + np.asarray(torch.as_tensor(extra_cost(a, o_m, o_bar, np.full(len(a), eligible[r]))).double())
             return d_r
 
-        cost_fn.R = len(remaining)  # a search may also score against goal object r < R alone: cost_fn(a, r)
+        cost_fn.R = len(eligible)  # a search may also score against goal object r < R alone: cost_fn(a, r)
         search(cost_fn)  # 4-5 (13): sample and score M actions (search_actions: one CEM, or one per goal object)
         a_all, d_all, g_all = (np.concatenate([s[i] for s in scored]) for i in range(3))  # (M * iters, ...)
-        m_star = int(np.argmin(d_all))  # 14: m* = argmin_m d_m
+        if choose is None:
+            m_star = int(np.argmin(d_all))  # 14: m* = argmin_m d_m
+        else:  # 14 (--order model)
+            m_star = choose(a_all, d_all, g_all, lambda a: score_actions(a, observe, percept, physics_new, O_curr, O_left,
+                                                                         embed)[:2], O_goal)
         k = int(g_all[m_star])  #     g_m*, as an index into the original O_goal
         execute(a_all[m_star])  # 15: execute a_m* in MuJoCo ...
         remaining.remove(k)  #     ... and remove o_{g_m*}^goal from O_goal
         steps.append(dict(action=a_all[m_star], d=float(d_all[m_star]), goal_object=k, samples=a_all, d_all=d_all,
-                          S_curr=S_curr))
+                          S_curr=S_curr, eligible=eligible))
         if on_step is not None:
             on_step(steps[-1])
     return steps
@@ -171,6 +183,134 @@ def nearest_goal(o_bar: torch.Tensor, O_left: torch.Tensor) -> tuple[torch.Tenso
     dist = torch.cdist(o_bar[None].double(), O_left[None].double(),
                        compute_mode="donot_use_mm_for_euclid_dist")[0]  # ||o_i^goal - o_bar||_2   (M, R)
     return dist.min(1)  # 11: g_m = argmin_i;  12: d_m   (M,), (M,)
+
+
+# ----------------------------------------------------------------------------------------------
+# Line 14's order (beyond the paper: --order)
+# ----------------------------------------------------------------------------------------------
+# Line 14 is greedy: it takes the sample closest to any goal object left, whatever that object
+# rests on.  Sec. 2.5: "these orderings are essentially constraints on the physical stability of
+# intermediate towers, and should be derivable from a model with sufficient understanding of
+# physical interactions."  Ours does not derive it: f_physics barely moves an unsupported block's
+# vector (held_ratio ~0.96, results/NOTES.md), so a block placed before its support costs about as
+# little as one placed after.  --order restricts lines 11-14 to the goal objects left that may go
+# next (``eligible``), read off the goal segments' masks, the goal image alone (never the goal's
+# states); ``greedy`` is the paper's line 14.
+ORDERS = ("greedy", "bottom-up", "support", "model")
+LOW_ROWS = 6  # bottom-up: within this many pixel rows (about half a block) of the lowest goal segment left
+
+
+def check_order(order: str) -> str:
+    if order not in ORDERS:
+        raise UserError(f"unknown --order {order!r}: use one of {', '.join(ORDERS)}")
+    return order
+
+
+def lowest_rows(masks: np.ndarray) -> np.ndarray:
+    """The lowest image row (rows grow downward) each goal segment reaches.  masks (N, H, W) -> (N,).
+
+    >>> m = np.zeros((2, 8, 8), bool); m[0, 5:8, 2:6] = True; m[1, 2:5, 3:5] = True
+    >>> lowest_rows(m).tolist()
+    [7, 4]
+    """
+    rows = np.arange(masks.shape[1])[None, :, None]  # (1, H, 1)
+    return np.where(masks, rows, -1).max((1, 2))  # (N,)
+
+
+def below_graph(masks: np.ndarray, gap: int = 2) -> list[set[int]]:
+    """below[k] = the goal segments that segment k touches from above: a pixel on k's bottom edge
+    with a pixel of segment j at most ``gap`` rows under it, in the same column.
+
+    >>> m = np.zeros((3, 8, 8), bool); m[0, 5:8, 2:6] = True; m[1, 2:5, 3:5] = True; m[2, 6:8, 7:8] = True
+    >>> below_graph(m)
+    [set(), {0}, set()]
+    """
+    N, H, _ = masks.shape
+    edge = masks & ~np.concatenate([masks[:, 1:], np.zeros_like(masks[:, :1])], 1)  # k's bottom edge   (N, H, W)
+    below = []
+    for k in range(N):
+        r, c = np.nonzero(edge[k])
+        hit = set()
+        for dr in range(1, gap + 1):
+            ok = r + dr < H
+            hit |= set(np.nonzero(masks[:, r[ok] + dr, c[ok]].any(1))[0].tolist())
+        below.append(hit - {k})
+    return below
+
+
+def line14_order(order: str, masks: np.ndarray):
+    """Line 14's order as a function ``eligible(remaining) -> the goal objects that may go next``
+    (indices into O_goal), from the goal segments' masks (N, H, W); None for ``greedy`` (all of them):
+
+    bottom-up   the goal objects left whose lowest row is within LOW_ROWS of the lowest row among them
+    support     the goal objects left that touch no goal object left from above (``below_graph``);
+                where none does (a cycle of touches), bottom-up's
+
+    A two-block goal, a cube on a cube: the upper block is not eligible first, and is once the lower is placed.
+
+    >>> m = np.zeros((2, 64, 64), bool); m[0, 10:24, 20:34] = True; m[1, 24:38, 20:34] = True
+    >>> [line14_order(o, m)([0, 1]) for o in ("bottom-up", "support")], line14_order("support", m)([0])
+    ([[1], [1]], [0])
+    >>> line14_order("greedy", m) is None
+    True
+    """
+    check_order(order)
+    if order in ("greedy", "model"):
+        return None  # 14: m* = argmin_m d_m over every goal object left (the paper; model: ``model_choice``)
+    low = lowest_rows(np.asarray(masks, bool))  # (N,)
+    below = below_graph(np.asarray(masks, bool)) if order == "support" else None
+
+    def eligible(remaining: list[int], O_goal=None, O_curr=None) -> list[int]:
+        lowest = max(low[k] for k in remaining)
+        by_row = [k for k in remaining if low[k] >= lowest - LOW_ROWS]  # the lowest goal segments left
+        if order == "bottom-up":
+            return by_row
+        free = [k for k in remaining if not below[k] & set(remaining)]  # nothing left under k
+        return free or by_row
+
+    return eligible
+
+
+W_ORDER = 10.0  # --order model: the weight of the predicted movement (pixel_terms' units)
+
+
+def model_choice(f_render, w: float = W_ORDER):
+    """--order model: line 14 chooses among the goal objects by the model itself.  Each goal
+    object g that some sample aimed at offers its best sample m_g; line 14 takes
+
+        m* = argmin_g  d_{m_g} + w * c * L2(f_render(o_m_g), f_render(o_bar_m_g))
+
+    Sec. 3.4's before/after-physics term (``sawyer_sim.pixel_terms``' w_move, the same units: c is
+    the mean distance between goal object vectors), here only in the choice among goal objects,
+    not within one goal object's search: a block that f_physics predicts to move (to fall) costs
+    more.  f_render: O (B, 1, D) -> (I_hat (B, 3, 64, 64), ...).
+
+    Two goal objects, sample 1 aimed at goal 1 closer (d 1 against 2) but predicted to move by 1
+    pixel unit, so goal 0's sample wins at w = 1 (c = 1 here, the goal vectors 1 apart):
+
+    >>> f = lambda O: (O[:, 0, :1, None, None].expand(-1, 3, 64, 64),)   # paints the first number
+    >>> a, d, g = np.zeros((2, 8)), np.array([2.0, 1.0]), np.array([0, 1])
+    >>> rescore = lambda a: (torch.zeros(len(a), 2), torch.tensor([[0.0, 0], [1, 0]])[:len(a)])
+    >>> model_choice(f, 1.0)(a, d, g, rescore, torch.tensor([[0.0, 0], [1, 0]])), model_choice(f, 0.0)(a, d, g, rescore, torch.eye(2))
+    (0, 1)
+    """
+    @torch.no_grad()
+    def choose(a_all, d_all, g_all, rescore, O_goal) -> int:
+        ks = np.unique(g_all)  # the goal objects some sample aimed at
+        cand = np.array([np.flatnonzero(g_all == k)[np.argmin(d_all[g_all == k])] for k in ks])  # m_g   (R,)
+        o_m, o_bar = rescore(a_all[cand])  # lines 6-10 again, for these R actions   (R, D) each
+        I = f_render(torch.cat([o_m, o_bar])[:, None])[0].double()  # f_render(o_m), f_render(o_bar)   (2R, 3, 64, 64)
+        move = ((I[:len(cand)] - I[len(cand):]) ** 2).mean((1, 2, 3)).numpy()  # (R,)
+        c = float(torch.pdist(O_goal.double()).mean()) if len(O_goal) > 1 else float(O_goal.double().norm(dim=1).mean())
+        return int(cand[np.argmin(d_all[cand] + w * c * move)])
+
+    return choose
+
+
+def order_hooks(order: str, masks: np.ndarray, f_render=None, w: float = W_ORDER) -> dict:
+    """algorithm1's ``order`` and ``choose`` hooks for --order (greedy: neither, the paper's line 14)."""
+    return dict(order=line14_order(order, masks),
+                choose=model_choice(f_render, w) if order == "model" else None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -454,6 +594,9 @@ class Episode:
     def run(self, on_step=None, **hooks) -> list[dict]:
         if isinstance(self.renderer, SegmentProcess) and not self.oracle:  # lines 6 and 8 overlapped, same values
             hooks.setdefault("embed", lambda a: self.renderer.encode(a, self.percept))
+        f_render = None if self.oracle else (lambda O: self.learned.model.render(O, None))
+        for k, v in order_hooks(self.cfg.order, goal_views(self.goal)[1], f_render, self.cfg.order_weight).items():
+            hooks.setdefault(k, v)  # --order (greedy: None, None)
         return algorithm1(self.S_goal(), self.percept, self.physics_new, self.observe, self.segment_placed,
                           self.execute, self.search, on_step, **hooks)
 
@@ -578,6 +721,10 @@ class PlanConfig:
     "samples per CEM iteration for the oracle methods (each is a MuJoCo rollout)"
     search: str = "cem"
     "lines 4-5: cem (the paper's one CEM) | per-goal (one CEM per goal object left, on its distance alone; the same budget)"
+    order: str = "greedy"
+    "line 14: greedy (the paper's: any goal object left) | bottom-up (only the lowest goal segments left) | support (only goal objects that touch no goal segment left from above) | model (each goal object's best sample, plus the predicted movement f_render shows); all beyond the paper"
+    order_weight: float = W_ORDER
+    "--order model: weight of the predicted movement of the new block (Sec. 3.4's before/after term)"
     shape_floor: float = 0.02
     "CEM: no shape's probability drops below this"
     footprint: bool = True
@@ -621,6 +768,10 @@ def check_config(cfg: PlanConfig) -> None:
         raise UserError(f"--limit must be 0 (all goals) or a positive number, got {cfg.limit}")
     if cfg.search not in SEARCHES:
         raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(SEARCHES)}")
+    check_order(cfg.order)
+    if cfg.order == "model" and cfg.method in ORACLES:
+        raise UserError(f"--order model needs the learned f_render, which {cfg.method} has not: use --order greedy, "
+                        f"bottom-up or support")
     for name in ("iters", "oracle_iters"):
         if getattr(cfg, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")
@@ -729,7 +880,7 @@ def run(cfg: PlanConfig, method: str | None = None, quiet: bool = False, summary
     iters, samples = (cfg.oracle_iters, cfg.oracle_samples) if method in ORACLES else (cfg.iters, cfg.samples)
     curve = accuracy_curve(results)
     summary = dict(method=method, goals=str(cfg.goals), accuracy=n_ok / max(n, 1), n_success=n_ok, n=n,
-                   seconds_per_action=sec, search=cfg.search,
+                   seconds_per_action=sec, search=cfg.search, order=cfg.order,
                    cem=dict(iters=iters, samples=samples, elite_frac=cfg.elite_frac),
                    time_share={k: round(v, 3) for k, v in TIMERS.items()}, accuracy_vs_threshold=curve,
                    per_set={s.name: [r["success"] for r in results if r["set"] == s.name] for s in sets},

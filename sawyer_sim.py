@@ -583,6 +583,10 @@ class SawyerConfig:
     "the pixel terms are rendered for this best fraction (by object distance) of each CEM batch; the rest get the batch's largest value"
     search: str = "cem"
     "lines 4-5: cem (the paper's) or per-goal (one CEM per goal object left), as plan.py's --search"
+    order: str = "greedy"
+    "line 14, as plan.py's --order: greedy (the paper's), bottom-up, support (both read the goal segments' masks) or model"
+    order_weight: float = plan.W_ORDER
+    "--order model: weight of the predicted movement at line 14"
     iters: int = 3
     "CEM iterations per action (paper 5)"
     samples: int = 200
@@ -629,12 +633,16 @@ class Builder:
         """Lines 6-8 by the embedder: actions (M, 8) -> o_m (M, 1, D), as algorithm1's ``embed``."""
         return self.embedder(a)[:, None]
 
+    def camera_segments(self, refine=None) -> tuple[torch.Tensor, np.ndarray]:
+        """The real camera image, segmented (steps 1-4): the model's input (K, 3, 64, 64) and the
+        masks (K, 64, 64).  ``refine``: ``segment``'s hook."""
+        img, oracle = self.world.camera(), self.cfg.oracle_masks
+        segs, masks = segment(img, self.seg, self.index, self.world.camera_masks() if oracle else None, refine)
+        return (images(segs) if len(segs) else torch.zeros(0, 3, data.IMG, data.IMG)), masks
+
     def observe_camera(self) -> torch.Tensor:
-        """Line 3 (and the goal): the real camera image, segmented (steps 1-4), as the model's
-        input (K, 3, 64, 64)."""
-        img = self.world.camera()
-        segs, _ = segment(img, self.seg, self.index, self.world.camera_masks() if self.cfg.oracle_masks else None)
-        return images(segs) if len(segs) else torch.zeros(0, 3, data.IMG, data.IMG)
+        """Line 3: the placed blocks as the camera sees them, segmented, (K, 3, 64, 64)."""
+        return self.camera_segments()[0]
 
     @torch.no_grad()
     def build(self, goal: dict, rng: np.random.Generator, record: bool = False) -> dict:
@@ -645,7 +653,7 @@ class Builder:
                 raise UserError(f"goal {goal['id']} has a {b.shape}: the arm picks only {' and '.join(PICKABLE)}")
         w.reset(goal["blocks"])
         goal_img = w.camera()
-        S_goal = self.observe_camera()  # (N, 3, 64, 64)
+        S_goal, goal_masks = self.camera_segments()  # (N, 3, 64, 64), (N, 64, 64)
         w.reset([])
         w.recording = [] if record else None
         plan_s, t_exec = [0.0], [0.0]
@@ -673,8 +681,9 @@ class Builder:
         if len(S_goal):
             steps = plan.algorithm1(S_goal, self.learned.percept, self.learned.physics_new, self.renderer,
                                     self.observe_camera, execute, search,
-                                    embed=self.embed if cfg.embedder else None,
-                                    extra_cost=extra_cost)
+                                    embed=self.embed if cfg.embedder else None, extra_cost=extra_cost,
+                                    **plan.order_hooks(cfg.order, goal_masks, lambda O: self.model.render(O, None),
+                                                       cfg.order_weight))  # --order: line 14
         built = w.blocks()
         s = plan.score_build(goal["blocks"], built, cfg.threshold)
         frames = w.recording or []

@@ -583,6 +583,36 @@ def test_algorithm1_hooks_embed_and_extra_cost():
     assert seen[0] == ((3, 2), (3, 2), [0, 1, 1]) and seen[1][2] == [1, 1, 1]  # rows of the original O_goal
 
 
+def test_algorithm1_order_hook_restricts_line_14_to_the_eligible_goal_objects():
+    S_goal = torch.tensor([[0.0, 0.0], [5.0, 5.0]])  # goal 1 is matched exactly, goal 0 only within 0.1
+    candidates = np.array([[0, 0.1, 0.0, 0, 0, 0, 0, 0], [0, 5.0, 5.0, 0, 0, 0, 0, 0]])
+    asked = []
+
+    def order(remaining, O_goal, O_curr):  # goal 1 may go only once goal 0 is placed
+        asked.append(list(remaining))
+        return [0] if 0 in remaining else remaining
+
+    common = dict(percept=lambda S: S, physics_new=lambda O: O[:, 0],
+                  observe=lambda a: torch.as_tensor(a[:, 1:3], dtype=torch.float32),
+                  segment_placed=lambda: torch.zeros(0, 2), execute=lambda a: None, search=lambda cost: cost(candidates))
+    assert [s["goal_object"] for s in plan.algorithm1(S_goal, **common)] == [1, 0]  # greedy: the exact match first
+    steps = plan.algorithm1(S_goal, **common, order=order)
+    assert [s["goal_object"] for s in steps] == [0, 1] and [s["eligible"] for s in steps] == [[0], [1]]
+    assert asked == [[0, 1], [1]] and steps[0]["d"] == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("order", ["bottom-up", "support"])
+def test_an_ordered_build_places_the_lower_block_first(order):
+    """A cube on a cube, the upper one listed first: the rule, read off the rendered goal's masks,
+    lets only the lower one go first, whatever the (untrained) model prefers."""
+    goal = {"id": "two", "blocks": [Block("cube", [0.2, -0.25, 0.7], rgb=[0.9, 0.2, 0.1]),
+                                    Block("cube", [0.2, -0.25, -0.1], rgb=[0.1, 0.3, 0.9])], "image": None, "masks": None}
+    cfg = plan.PlanConfig(iters=1, samples=16, order=order)
+    ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(_tiny_model()), observe.SegmentRenderer())
+    steps = ep.run()
+    assert [s["goal_object"] for s in steps] == [1, 0] and [s["eligible"] for s in steps] == [[1], [0]]
+
+
 # -- line 6 and the learned model ------------------------------------------------------------------
 def test_fast_segments_equal_data_render_segment():
     r = observe.SegmentRenderer()
@@ -674,6 +704,11 @@ def test_shipped_default_checkpoint_builds_a_one_block_goal():
 def test_unknown_method_lists_the_valid_ones():
     with pytest.raises(UserError, match="oracle-objects"):
         plan.main(["--method", "magic", "--goals", str(GOALS / "pyramid")])
+
+
+def test_unknown_order_lists_the_valid_ones():
+    with pytest.raises(UserError, match="unknown --order 'top-down': use one of greedy, bottom-up, support, model"):
+        plan.main(["--order", "top-down", "--goals", str(GOALS / "pyramid")])
 
 
 def test_goals_folder_without_goals_json(tmp_path):

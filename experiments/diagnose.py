@@ -3,13 +3,16 @@ fails: perception, physics or the search of Algorithm 1 (Sec. 2.5)?  Teacher-for
 rebuilt bottom-up from its true blocks, and each step is scored with plan.py's lines 6-12.
 
     python -m experiments.diagnose --goals goals --limit 2     # 2 goals of every set; last line: the shares
-    python -m experiments.diagnose --goals goals --limit 10 --scan-x   # and how precisely each block must land
+    python -m experiments.diagnose --goals goals --limit 10 --scan-x   # and how precisely each block must land in x
+    python -m experiments.diagnose --goals goals --limit 10 --scan-x --scan-z   # in x and in z (drop height)
 
 Writes OUT/diagnose.json (default runs/plan/diagnose; ``--out results`` refreshes the committed
 one) with every step and the config, and prints ``diagnose --search S steps N  perception ..%  physics ..%
 sampling ..%  model ..%  best_action_ok ..%``.  With ``--scan-x``, one line per set first: how often
 the x where the model puts a block (its own goal object's d, everything else true) lies inside
-the x range where MuJoCo lets the block and those below it stay (``scan_x``).
+the x range where MuJoCo lets the block and those below it stay (``scan``); ``--scan-z`` does the
+same along z, the height the block is released at.  The rebuild is bottom-up (the true blocks
+sorted by height), so these say how precisely the model places a block whose supports are in place.
 """
 from __future__ import annotations
 
@@ -39,6 +42,8 @@ class DiagnoseConfig(plan.PlanConfig):
     "output folder for diagnose.json (default runs/plan/diagnose)"
     scan_x: bool = False
     "also scan the true action's x over +-0.6: where the model puts each block, against where the simulator lets it stay"
+    scan_z: bool = False
+    "the same along z (the release height) over +-0.6"
 
 
 def search(ep: Episode, O_left: torch.Tensor, dist: ActionDist, rng: np.random.Generator, cfg) -> dict:
@@ -58,18 +63,20 @@ def search(ep: Episode, O_left: torch.Tensor, dist: ActionDist, rng: np.random.G
     return dict(x=a[int(np.argmin(d))], cost=float(d.min()))
 
 
-SCAN = np.round(np.linspace(-0.6, 0.6, 25), 2)  # offsets in x of the x-scan, 0.05 apart
+SCAN = np.round(np.linspace(-0.6, 0.6, 25), 2)  # offsets of a scan (in x, or z), 0.05 apart
+SCAN_AXES = {"x": plan.A_X, "z": plan.A_Z}  # --scan-x, --scan-z: the action's column
 
 
-def scan_x(ep: Episode, blocks: list, order: list, t: int, o_goal: torch.Tensor, cfg) -> dict:
+def scan(ep: Episode, blocks: list, order: list, t: int, o_goal: torch.Tensor, cfg, axis: str = "x") -> dict:
     """Step t of a teacher-forced rebuild (the true blocks order[:t] placed): the true action of
-    block order[t] moved by each offset in SCAN along x.  ``model``: the offset whose d (lines
+    block order[t] moved by each offset in SCAN along ``axis`` (x, or z: the release height; a
+    negative z offset starts the block inside its support, which MuJoCo pushes it out of).  ``model``: the offset whose d (lines
     6-12, to this block's own goal object ``o_goal`` (1, D)) is lowest.  ``tolerance``: the offsets
     around 0 at which MuJoCo leaves this block and every placed one within the metric's threshold
     of its goal pose (a block that tips, or knocks one down, fails).  An offset of 0 is the true
     action, so the tolerance holds it unless the true pose itself is not stable."""
     a = np.repeat(data.true_action(blocks[order[t]])[None], len(SCAN), 0)  # (S, 8)
-    a[:, plan.A_X] += SCAN
+    a[:, SCAN_AXES[axis]] += SCAN
     d = common.score(ep, a, o_goal)[0].numpy()  # (S,)
     ok = []
     for a_s in a:
@@ -87,16 +94,16 @@ def scan_x(ep: Episode, blocks: list, order: list, t: int, o_goal: torch.Tensor,
     return dict(model_offset=m, tol_lo=float(SCAN[lo]), tol_hi=float(SCAN[hi]), within=bool(SCAN[lo] <= m <= SCAN[hi]))
 
 
-def scan_summary(rows: list[dict]) -> dict:
+def scan_summary(rows: list[dict], key: str = "scan") -> dict:
     """Per set: steps, the share whose model offset lies inside the tolerance, the median
-    tolerance width and the median |model offset|.
+    tolerance width and the median |model offset| (``key``: "scan" for x, "scan_z" for z).
 
     >>> scan_summary([dict(set="s", scan=dict(model_offset=0.1, tol_lo=-0.1, tol_hi=0.2, within=True))])["s"]
     {'steps': 1, 'within': 1.0, 'tolerance_width': 0.3, 'abs_model_offset': 0.1}
     """
     out = {}
     for name in dict.fromkeys(r["set"] for r in rows):
-        sc = [r["scan"] for r in rows if r["set"] == name]
+        sc = [r[key] for r in rows if r["set"] == name]
         width = [x["tol_hi"] - x["tol_lo"] if x["tol_lo"] is not None else 0.0 for x in sc]
         out[name] = dict(steps=len(sc), within=round(float(np.mean([x["within"] for x in sc])), 3),
                          tolerance_width=round(float(np.median(width)), 3),
@@ -121,7 +128,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     learned = {m: Learned(model, m == "ours", cfg.device, cfg.batch) for m in ("ours", "nophysics")}
     renderer, rows = SegmentRenderer(), []
-    for set_dir in data.goal_sets(cfg.goals):
+    for set_dir in common.tower_sets(cfg.goals):  # Table 1's six sets under a folder, or the one set named
         for j, goal in enumerate(data.load_goals(set_dir)[: cfg.limit or None]):
             rng, blocks = np.random.default_rng([cfg.seed, j]), goal["blocks"]
             ours, nophys = (Episode(m, goal, cfg, rng, learned[m], renderer) for m in ("ours", "nophysics"))
@@ -144,7 +151,9 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
                 rows.append(dict(set=set_dir.name, id=goal["id"], step=t, d_true=float(d_true[0]), d_best=best["cost"],
                                  perception_ok=bool(g_true_np[0] == k), physics_ok=bool(g_true[0] == k), best_ok=bool(ok)))
                 if cfg.scan_x:
-                    rows[-1]["scan"] = scan_x(ours, blocks, order, t, O_goal[[k]], cfg)
+                    rows[-1]["scan"] = scan(ours, blocks, order, t, O_goal[[k]], cfg, "x")
+                if cfg.scan_z:
+                    rows[-1]["scan_z"] = scan(ours, blocks, order, t, O_goal[[k]], cfg, "z")
     renderer.close()
     n = max(len(rows), 1)
     blame = dict(
@@ -153,14 +162,15 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
         sampling=sum(r["d_best"] > r["d_true"] for r in rows) / n,
         model=sum(r["d_best"] <= r["d_true"] and not r["best_ok"] for r in rows) / n,
         best_action_ok=sum(r["best_ok"] for r in rows) / n)
-    scan = scan_summary(rows) if cfg.scan_x else None
+    scans = {ax: scan_summary(rows, key) for ax, key, on in (("x", "scan", cfg.scan_x), ("z", "scan_z", cfg.scan_z)) if on}
     out = Path(cfg.out or "runs/plan/diagnose")
     util.write_json(out / "diagnose.json", dict(blame=blame, search=cfg.search, steps=rows, config=asdict(cfg),
-                                                **({"scan_x": scan} if scan else {})))
+                                                **{f"scan_{ax}": v for ax, v in scans.items()}))
     print(f"wrote {out / 'diagnose.json'}")
-    for name, v in (scan or {}).items():
-        print(f"x-scan {name:<14s} steps {v['steps']:3d}  model within tolerance {100 * v['within']:.0f}%  "
-              f"tolerance width {v['tolerance_width']:.2f}  |model offset| {v['abs_model_offset']:.2f}")
+    for ax, summary in scans.items():
+        for name, v in summary.items():
+            print(f"{ax}-scan {name:<14s} steps {v['steps']:3d}  model within tolerance {100 * v['within']:.0f}%  "
+                  f"tolerance width {v['tolerance_width']:.2f}  |model offset| {v['abs_model_offset']:.2f}")
     print(f"diagnose --search {cfg.search} steps {len(rows)}  " + "  ".join(f"{k} {100 * v:.0f}%" for k, v in blame.items()))
     return blame
 

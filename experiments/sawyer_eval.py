@@ -37,7 +37,6 @@ from util import UserError
 from experiments.closed_loop import supports
 from experiments.common import parse_seeds
 from observe import A_SHAPE, A_X
-from perceive import images
 from sawyer_sim import PICKABLE, SHAPES, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, pixel_terms, segment
 
 
@@ -331,11 +330,9 @@ class LayerCutBuilder(Builder):
         super().__init__(cfg, quiet)
         self.rows = layer_rows(self.world)
 
-    def observe_camera(self) -> torch.Tensor:
-        img, oracle = self.world.camera(), self.cfg.oracle_masks
-        cut = None if oracle else (lambda m: layer_cut(m, self.rows, self.seg.min_pixels))
-        segs, _ = segment(img, self.seg, self.index, self.world.camera_masks() if oracle else None, cut)
-        return images(segs) if len(segs) else torch.zeros(0, 3, data.IMG, data.IMG)
+    def camera_segments(self, refine=None):
+        cut = None if self.cfg.oracle_masks else (lambda m: layer_cut(m, self.rows, self.seg.min_pixels))
+        return super().camera_segments(cut)
 
 
 def make_builder(cfg: SawyerEvalConfig) -> Builder:
@@ -437,6 +434,7 @@ def main(argv=None):
         raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
     if cfg.search not in plan.SEARCHES:
         raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(plan.SEARCHES)}")
+    plan.check_order(cfg.order)
     if cfg.seeds:
         parse_seeds(cfg.seeds)  # a bad list is refused before anything runs
     builds = not (cfg.make_goals or cfg.probe_segments or cfg.true_actions or cfg.diagnose_shapes)

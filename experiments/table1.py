@@ -54,7 +54,7 @@ class Table1Config(plan.PlanConfig):
 
 
 REUSE_KEYS = ("checkpoint", "search", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples", "footprint",
-              "seed", "threshold")
+              "seed", "threshold", "order", "order_weight")
 RETIRED = dict(action_range="train", goal_source="files", extra_terms=False, oracle_shadows=False,
                shadows=False)  # fields of summaries written before these variants left plan.py (a728ab4): reused only at these values
 
@@ -84,11 +84,15 @@ def reusable(cfg: Table1Config, folder: Path, s: Path, m: str, search: str) -> d
 
 
 def entries(cfg: Table1Config) -> list[tuple[str, str, str]]:
-    """--table-methods as (method, search, folder name) per row; METHOD alone runs --search.
+    """--table-methods as (method, search, folder name) per row; METHOD alone runs --search.  An
+    --order other than greedy (the paper's line 14) is in every folder name.
 
     >>> entries(Table1Config(table_methods="ours,ours:per-goal"))
     [('ours', 'cem', 'ours'), ('ours', 'per-goal', 'ours-per-goal')]
+    >>> entries(Table1Config(table_methods="ours:per-goal", order="bottom-up"))
+    [('ours', 'per-goal', 'ours-per-goal-bottom-up')]
     """
+    tail = "" if cfg.order == "greedy" else f"-{cfg.order}" + (f"{cfg.order_weight:g}" if cfg.order == "model" else "")
     out = []
     for tok in (t.strip() for t in cfg.table_methods.split(",") if t.strip()):
         m, _, search = tok.partition(":")
@@ -98,12 +102,13 @@ def entries(cfg: Table1Config) -> list[tuple[str, str, str]]:
         plan.check_method(m)
         if search and search not in plan.SEARCHES:
             raise UserError(f"--table-methods {tok}: unknown search {search!r}: use one of {', '.join(plan.SEARCHES)}")
-        out.append((m, search or cfg.search, f"{m}-{search}" if search else m))
+        out.append((m, search or cfg.search, (f"{m}-{search}" if search else m) + tail))
     return out
 
 
-def row_name(m: str, search: str, explicit: bool) -> str:
-    return "SAVP (stand-in)" if m == "savp" else TABLE_NAMES[m] + (f", {search}" if explicit else "")
+def row_name(m: str, search: str, explicit: bool, order: str = "greedy") -> str:
+    return "SAVP (stand-in)" if m == "savp" else (TABLE_NAMES[m] + (f", {search}" if explicit else "")
+                                                  + (f", {order} order" if order != "greedy" else ""))
 
 
 def records(folder: Path, set_dir: Path, goals: list[dict]) -> list[dict]:
@@ -144,11 +149,11 @@ def table(cfg: Table1Config, path: str = "") -> str:
                 print(f"table  {name:24s} {s.name:15s} {sum(r['success'] for r in rs)}/{len(rs)}  {sec:.2f} s/action",
                       flush=True)
         n_act = sum(len(r["actions"]) for r in recs)
-        cells[name] = dict(label=row_name(m, search, ex), folder=str(folder), search=search,
+        cells[name] = dict(label=row_name(m, search, ex, cfg.order), folder=str(folder), search=search, order=cfg.order,
                            per_set={s.name: [r["success"] for r in recs if r["set"] == s.name] for s in sets},
                            seconds_per_action=sum(r["seconds"] for r in recs) / max(n_act, 1),
                            closed_loop=closed_loop.shares(recs, cfg.threshold), curve=plan.accuracy_curve(recs))
-    budget = (f"--search {cfg.search} unless named, CEM {cfg.iters}x{cfg.samples}, oracles {cfg.oracle_iters}x"
+    budget = (f"--search {cfg.search} unless named, --order {cfg.order}, seed {cfg.seed}, CEM {cfg.iters}x{cfg.samples}, oracles {cfg.oracle_iters}x"
               f"{cfg.oracle_samples}{', --footprint' if cfg.footprint else ''}, "
               f"{'all' if not cfg.limit else cfg.limit} goals/set from goal {cfg.first}")
     head = ("| | paper | all | " + " | ".join(s.name for s in sets)

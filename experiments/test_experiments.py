@@ -85,13 +85,14 @@ def test_diagnose_with_the_shipped_model_blames_neither_perception_nor_physics(t
     """With the shipped weights, the true action of every step of bridge/0 is nearest its own goal
     object, without f_physics and with it (README, section 3)."""
     cfg = diagnose.DiagnoseConfig(goals=str(GOALS / "bridge"), limit=1, iters=1, samples=8, threads=1,
-                                  out=str(tmp_path / "diag"), scan_x=True)
+                                  out=str(tmp_path / "diag"), scan_x=True, scan_z=True)
     blame = diagnose.diagnose(cfg)
     saved = json.loads((tmp_path / "diag/diagnose.json").read_text())
     steps = saved["steps"]
     # the x-scan: offset 0 is the true action, which rebuilds the goal, so every tolerance holds 0
     assert all(s["scan"]["tol_lo"] is not None and s["scan"]["tol_lo"] <= 0 <= s["scan"]["tol_hi"] for s in steps), steps
-    assert saved["scan_x"]["bridge"]["steps"] == 5
+    assert saved["scan_x"]["bridge"]["steps"] == 5 and saved["scan_z"]["bridge"]["steps"] == 5
+    assert all(s["scan_z"]["tol_lo"] is not None and s["scan_z"]["tol_lo"] <= 0 <= s["scan_z"]["tol_hi"] for s in steps)
     assert [s["step"] for s in steps] == [0, 1, 2, 3, 4]  # one per goal block, bottom up
     assert all(s["d_true"] > 0 for s in steps)  # our render of a true action is not the goal png's pixels
     assert all(s["perception_ok"] and s["physics_ok"] for s in steps), steps
@@ -245,6 +246,13 @@ def test_validate_builds_once_per_seed_and_prints_the_mean(tmp_path, capsys):
     assert (tmp_path / "o2p2_medium").is_dir() and (tmp_path / "o2p2_medium_seed1").is_dir()
     with pytest.raises(util.UserError, match="repeats a seed"):
         validate.main(args + ["--seeds", "0,0"])
+
+
+def test_validate_table1_and_sawyer_refuse_an_unknown_order_in_one_line():
+    for script in ("experiments.validate", "experiments.table1", "experiments.sawyer_eval"):
+        rc, log = run(script, *(["results/o2p2_medium.pt"] if script.endswith("validate") else []), "--order", "sideways")
+        assert rc == 2 and "unknown --order 'sideways': use one of greedy, bottom-up, support, model" in log, (script, log)
+        assert "Traceback" not in log, log
 
 
 def test_validate_refuses_a_file_that_is_not_a_checkpoint_by_name():

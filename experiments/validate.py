@@ -60,6 +60,10 @@ class ValidateConfig:
     "search seeds, comma-separated: goal j is planned with numpy Generator([seed, j]) once per seed, and a last line gives the mean"
     search: str = "cem"
     "plan.py's --search, the same for every candidate (the test split, goals 30-49, is built with per-goal at 5 x 1000)"
+    order: str = "greedy"
+    "plan.py's --order (line 14): greedy (the paper's), bottom-up, support or model"
+    order_weight: float = plan.W_ORDER
+    "plan.py's --order-weight (--order model)"
 
 
 def validation_goals(cfg: ValidateConfig) -> Path:
@@ -79,17 +83,22 @@ def validation_goals(cfg: ValidateConfig) -> Path:
 def validate(cfg: ValidateConfig, checkpoint: str, seed: int = 0) -> dict:
     c = Path(checkpoint)
     name = f"{c.parent.parent.name}_{c.stem}" if c.parent.name == "snapshots" else c.stem  # RUN_stepN_Mmin
-    out = Path(cfg.out) / (name + (f"_seed{seed}" if seed else ""))
+    out = Path(cfg.out) / (name + (f"_{cfg.search}" if cfg.search != "cem" else "")
+                           + (f"_{cfg.order}" if cfg.order != "greedy" else "")
+                           + (f"_w{cfg.order_weight:g}" if cfg.order == "model" else "") + (f"_seed{seed}" if seed else ""))
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
-                   threads=cfg.threads, seed=seed, search=cfg.search)  # fixed, so candidates compare
+                   threads=cfg.threads, seed=seed, search=cfg.search, order=cfg.order,
+                   order_weight=cfg.order_weight)  # fixed, so candidates compare
     summary = plan.run(pcfg, quiet=True)
     s = closed_loop.shares(closed_loop.load_records(out))
     res = dict(checkpoint=checkpoint, built=summary["n_success"], n=summary["n"],
                per_set={k: sum(v) for k, v in summary["per_set"].items()},
                order_error_builds=s["builds_with_order_error"], first_error=s["first_error"],
-               seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], seed=seed)
-    print(f"validation {checkpoint}  seed {seed}  built {res['built']}/{res['n']}  "
+               seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], seed=seed, search=cfg.search,
+               order=cfg.order, order_weight=cfg.order_weight if cfg.order == "model" else None)
+    order = cfg.order + (f" (weight {cfg.order_weight:g})" if cfg.order == "model" else "")
+    print(f"validation {checkpoint}  --search {cfg.search}  --order {order}  seed {seed}  built {res['built']}/{res['n']}  "
           + "  ".join(f"{k} {res['per_set'].get(k, 0)}/{cfg.limit}" for k in SETS)
           + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}",
           flush=True)
@@ -119,6 +128,9 @@ def split_positional(argv: list[str]) -> tuple[list[str], list[str]]:
 def main(argv=None):
     ckpts, flags = split_positional(sys.argv[1:] if argv is None else argv)
     cfg = util.cli(ValidateConfig, {}, flags, description=__doc__.split("\n")[0])
+    plan.check_order(cfg.order)
+    if cfg.search not in plan.SEARCHES:
+        raise util.UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(plan.SEARCHES)}")
     if not ckpts:
         raise util.UserError("name one or more checkpoints, e.g. python -m experiments.validate results/o2p2_medium.pt")
     for c in ckpts:  # every candidate, before anything is built: "no checkpoint at ..." or "... is not an O2P2 checkpoint"
