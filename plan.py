@@ -106,7 +106,7 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
                     original S_goal / O_goal rows) -> torch or numpy (M,): added to d_m before line
                     14 (so CEM minimises the sum as well; the Sawyer's pixel terms, sawyer_sim.py)
     order           (remaining (list of O_goal rows), O_goal (N, D), O_curr (n, D)) -> the rows that
-                    may go next (``line14_order``, --order bottom-up or support): lines 11-14 look only
+                    may go next (``line14_order``, --order bottom-up): lines 11-14 look only
                     at those (None: all of them, the paper's greedy line 14)
     choose          (a_all (M', 8), d_all (M',), g_all (M',), rescore, O_goal) -> m*: line 14 over every
                     sample scored, where rescore(a (R, 8)) -> (o_m, o_bar) (R, D) runs lines 6-10 again
@@ -191,12 +191,13 @@ def nearest_goal(o_bar: torch.Tensor, O_left: torch.Tensor) -> tuple[torch.Tenso
 # Line 14 is greedy: it takes the sample closest to any goal object left, whatever that object
 # rests on.  Sec. 2.5: "these orderings are essentially constraints on the physical stability of
 # intermediate towers, and should be derivable from a model with sufficient understanding of
-# physical interactions."  Ours does not derive it: f_physics barely moves an unsupported block's
-# vector (held_ratio ~0.96, results/NOTES.md), so a block placed before its support costs about as
-# little as one placed after.  --order restricts lines 11-14 to the goal objects left that may go
-# next (``eligible``), read off the goal segments' masks, the goal image alone (never the goal's
-# states); ``greedy`` is the paper's line 14.
-ORDERS = ("greedy", "bottom-up", "support", "model")
+# physical interactions."  Ours does not derive it: f_physics moves an unsupported block's vector
+# only a little of the way to where it lands (held_ratio ~0.96, results/NOTES.md), so a block placed
+# before its support can cost as little as one placed after.  --order bottom-up restricts lines
+# 11-14 to the goal objects left that may go next (``eligible``), read off the goal segments'
+# masks, the goal image alone (never the goal's states); --order model lets the model choose
+# (``model_choice``); ``greedy`` is the paper's line 14.
+ORDERS = ("greedy", "bottom-up", "model")
 LOW_ROWS = 6  # bottom-up: within this many pixel rows (about half a block) of the lowest goal segment left
 
 
@@ -217,40 +218,20 @@ def lowest_rows(masks: np.ndarray) -> np.ndarray:
     return np.where(masks, rows, -1).max((1, 2))  # (N,)
 
 
-def below_graph(masks: np.ndarray, gap: int = 2) -> list[set[int]]:
-    """below[k] = the goal segments that segment k touches from above: a pixel on k's bottom edge
-    with a pixel of segment j at most ``gap`` rows under it, in the same column.
-
-    >>> m = np.zeros((3, 8, 8), bool); m[0, 5:8, 2:6] = True; m[1, 2:5, 3:5] = True; m[2, 6:8, 7:8] = True
-    >>> below_graph(m)
-    [set(), {0}, set()]
-    """
-    N, H, _ = masks.shape
-    edge = masks & ~np.concatenate([masks[:, 1:], np.zeros_like(masks[:, :1])], 1)  # k's bottom edge   (N, H, W)
-    below = []
-    for k in range(N):
-        r, c = np.nonzero(edge[k])
-        hit = set()
-        for dr in range(1, gap + 1):
-            ok = r + dr < H
-            hit |= set(np.nonzero(masks[:, r[ok] + dr, c[ok]].any(1))[0].tolist())
-        below.append(hit - {k})
-    return below
-
-
 def line14_order(order: str, masks: np.ndarray):
     """Line 14's order as a function ``eligible(remaining) -> the goal objects that may go next``
     (indices into O_goal), from the goal segments' masks (N, H, W); None for ``greedy`` (all of them):
 
     bottom-up   the goal objects left whose lowest row is within LOW_ROWS of the lowest row among them
-    support     the goal objects left that touch no goal object left from above (``below_graph``);
-                where none does (a cycle of touches), bottom-up's
+
+    (A support graph, where k may go once no goal segment left lies under k's bottom edge, built
+    31.0 of the 60 validation goals against bottom-up's 33.0 and left: results/NOTES.md section 19.)
 
     A two-block goal, a cube on a cube: the upper block is not eligible first, and is once the lower is placed.
 
     >>> m = np.zeros((2, 64, 64), bool); m[0, 10:24, 20:34] = True; m[1, 24:38, 20:34] = True
-    >>> [line14_order(o, m)([0, 1]) for o in ("bottom-up", "support")], line14_order("support", m)([0])
-    ([[1], [1]], [0])
+    >>> line14_order("bottom-up", m)([0, 1]), line14_order("bottom-up", m)([0])
+    ([1], [0])
     >>> line14_order("greedy", m) is None
     True
     """
@@ -258,15 +239,10 @@ def line14_order(order: str, masks: np.ndarray):
     if order in ("greedy", "model"):
         return None  # 14: m* = argmin_m d_m over every goal object left (the paper; model: ``model_choice``)
     low = lowest_rows(np.asarray(masks, bool))  # (N,)
-    below = below_graph(np.asarray(masks, bool)) if order == "support" else None
 
     def eligible(remaining: list[int], O_goal=None, O_curr=None) -> list[int]:
-        lowest = max(low[k] for k in remaining)
-        by_row = [k for k in remaining if low[k] >= lowest - LOW_ROWS]  # the lowest goal segments left
-        if order == "bottom-up":
-            return by_row
-        free = [k for k in remaining if not below[k] & set(remaining)]  # nothing left under k
-        return free or by_row
+        lowest = max(low[k] for k in remaining)  # the lowest goal segment left (rows grow downward)
+        return [k for k in remaining if low[k] >= lowest - LOW_ROWS]  # 14: only those within LOW_ROWS of it
 
     return eligible
 
@@ -722,7 +698,7 @@ class PlanConfig:
     search: str = "cem"
     "lines 4-5: cem (the paper's one CEM) | per-goal (one CEM per goal object left, on its distance alone; the same budget)"
     order: str = "greedy"
-    "line 14: greedy (the paper's: any goal object left) | bottom-up (only the lowest goal segments left) | support (only goal objects that touch no goal segment left from above) | model (each goal object's best sample, plus the predicted movement f_render shows); all beyond the paper"
+    "line 14: greedy (the paper's: any goal object left) | bottom-up (only the lowest goal segments left, read off the goal image's masks) | model (each goal object's best sample, plus the predicted movement f_render shows); all beyond the paper"
     order_weight: float = W_ORDER
     "--order model: weight of the predicted movement of the new block (Sec. 3.4's before/after term)"
     shape_floor: float = 0.02
@@ -770,8 +746,8 @@ def check_config(cfg: PlanConfig) -> None:
         raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(SEARCHES)}")
     check_order(cfg.order)
     if cfg.order == "model" and cfg.method in ORACLES:
-        raise UserError(f"--order model needs the learned f_render, which {cfg.method} has not: use --order greedy, "
-                        f"bottom-up or support")
+        raise UserError(f"--order model needs the learned f_render, which {cfg.method} has not: use --order greedy "
+                        f"or bottom-up")
     for name in ("iters", "oracle_iters"):
         if getattr(cfg, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")

@@ -584,7 +584,7 @@ class SawyerConfig:
     search: str = "cem"
     "lines 4-5: cem (the paper's) or per-goal (one CEM per goal object left), as plan.py's --search"
     order: str = "greedy"
-    "line 14, as plan.py's --order: greedy (the paper's), bottom-up, support (both read the goal segments' masks) or model"
+    "line 14, as plan.py's --order: greedy (the paper's), bottom-up (reads the goal segments' masks) or model"
     order_weight: float = plan.W_ORDER
     "--order model: weight of the predicted movement at line 14"
     iters: int = 3

@@ -601,13 +601,12 @@ def test_algorithm1_order_hook_restricts_line_14_to_the_eligible_goal_objects():
     assert asked == [[0, 1], [1]] and steps[0]["d"] == pytest.approx(0.1)
 
 
-@pytest.mark.parametrize("order", ["bottom-up", "support"])
-def test_an_ordered_build_places_the_lower_block_first(order):
+def test_a_bottom_up_build_places_the_lower_block_first():
     """A cube on a cube, the upper one listed first: the rule, read off the rendered goal's masks,
     lets only the lower one go first, whatever the (untrained) model prefers."""
     goal = {"id": "two", "blocks": [Block("cube", [0.2, -0.25, 0.7], rgb=[0.9, 0.2, 0.1]),
                                     Block("cube", [0.2, -0.25, -0.1], rgb=[0.1, 0.3, 0.9])], "image": None, "masks": None}
-    cfg = plan.PlanConfig(iters=1, samples=16, order=order)
+    cfg = plan.PlanConfig(iters=1, samples=16, order="bottom-up")
     ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(_tiny_model()), observe.SegmentRenderer())
     steps = ep.run()
     assert [s["goal_object"] for s in steps] == [1, 0] and [s["eligible"] for s in steps] == [[1], [0]]
@@ -707,7 +706,7 @@ def test_unknown_method_lists_the_valid_ones():
 
 
 def test_unknown_order_lists_the_valid_ones():
-    with pytest.raises(UserError, match="unknown --order 'top-down': use one of greedy, bottom-up, support, model"):
+    with pytest.raises(UserError, match="unknown --order 'top-down': use one of greedy, bottom-up, model"):
         plan.main(["--order", "top-down", "--goals", str(GOALS / "pyramid")])
 
 

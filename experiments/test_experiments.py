@@ -251,7 +251,7 @@ def test_validate_builds_once_per_seed_and_prints_the_mean(tmp_path, capsys):
 def test_validate_table1_and_sawyer_refuse_an_unknown_order_in_one_line():
     for script in ("experiments.validate", "experiments.table1", "experiments.sawyer_eval"):
         rc, log = run(script, *(["results/o2p2_medium.pt"] if script.endswith("validate") else []), "--order", "sideways")
-        assert rc == 2 and "unknown --order 'sideways': use one of greedy, bottom-up, support, model" in log, (script, log)
+        assert rc == 2 and "unknown --order 'sideways': use one of greedy, bottom-up, model" in log, (script, log)
         assert "Traceback" not in log, log
 
 

@@ -61,7 +61,7 @@ class ValidateConfig:
     search: str = "cem"
     "plan.py's --search, the same for every candidate (the test split, goals 30-49, is built with per-goal at 5 x 1000)"
     order: str = "greedy"
-    "plan.py's --order (line 14): greedy (the paper's), bottom-up, support or model"
+    "plan.py's --order (line 14): greedy (the paper's), bottom-up or model"
     order_weight: float = plan.W_ORDER
     "plan.py's --order-weight (--order model)"
 
