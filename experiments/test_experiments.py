@@ -208,10 +208,11 @@ def test_closed_loop_report_names_each_search_beside_the_teacher_forced_shares(t
     (tmp_path / "run/s").mkdir(parents=True)
     (tmp_path / "run/s/0.json").write_text(json.dumps(rec))
     (tmp_path / "run/s/1.json").write_text(json.dumps({**rec, "id": 1, "shapes_ok": False}))  # also a wrong shape
-    (tmp_path / "run/summary_s.json").write_text(json.dumps(dict(search="per-goal")))
+    (tmp_path / "run/summary_s.json").write_text(json.dumps(dict(search="per-goal", order="bottom-up")))
     (tmp_path / "diagnose.json").write_text(json.dumps(dict(search="cem", steps=[{}] * 4, blame=dict(perception=0.25))))
     lines = closed_loop.report([tmp_path / "run"], [tmp_path / "diagnose.json"])
-    assert lines[0].startswith("closed-loop --search per-goal (") and "order 2 (100%)" in lines[0], lines
+    assert lines[0].startswith("closed-loop --search per-goal --order bottom-up (") and "order 2 (100%)" in lines[0], lines
+    assert "failed 2  ended by an out-of-order step 2  first error" in lines[0], lines
     assert lines[0].endswith("failed builds holding a block of the wrong shape 1/2"), lines
     assert lines[1].startswith("teacher-forced --search cem (") and "4 steps): perception 25%" in lines[1], lines
     with pytest.raises(util.UserError, match="no .*diagnose.json: run `python -m experiments.diagnose"):
