@@ -10,8 +10,9 @@ Writes OUT/diagnose.json (default runs/plan/diagnose; ``--out results`` refreshe
 one) with every step and the config, and prints ``diagnose --search S steps N  perception ..%  physics ..%
 sampling ..%  model ..%  best_action_ok ..%``.  With ``--scan-x``, one line per set first: how often
 the x where the model puts a block (its own goal object's d, everything else true) lies inside
-the x range where MuJoCo lets the block and those below it stay (``scan``); ``--scan-z`` does the
-same along z, the height the block is released at.  The rebuild is bottom-up (the true blocks
+the x range where MuJoCo lets the block and those below it stay (``scan``), and how often the
+search's own choice does, where it chose that block; ``--scan-z`` does the same along z, the
+height the block is released at (offsets -0.4 to +2.0).  The rebuild is bottom-up (the true blocks
 sorted by height), so these say how precisely the model places a block whose supports are in place.
 """
 from __future__ import annotations
@@ -63,43 +64,54 @@ def search(ep: Episode, O_left: torch.Tensor, dist: ActionDist, rng: np.random.G
     return dict(x=a[int(np.argmin(d))], cost=float(d.min()))
 
 
-SCAN = np.round(np.linspace(-0.6, 0.6, 25), 2)  # offsets of a scan (in x, or z), 0.05 apart
-SCAN_AXES = {"x": plan.A_X, "z": plan.A_Z}  # --scan-x, --scan-z: the action's column
+SCAN = np.round(np.linspace(-0.6, 0.6, 25), 2)  # offsets of the x-scan, 0.05 apart
+SCANS = {"x": (plan.A_X, SCAN),  # --scan-x, --scan-z: the action's column and its offsets
+         "z": (plan.A_Z, np.round(np.linspace(-0.4, 2.0, 25), 2))}  # z: 0.1 apart, up to 2 above the true release
 
 
-def scan(ep: Episode, blocks: list, order: list, t: int, o_goal: torch.Tensor, cfg, axis: str = "x") -> dict:
+def scan(ep: Episode, blocks: list, order: list, t: int, o_goal: torch.Tensor, cfg, axis: str = "x",
+         chosen: np.ndarray | None = None) -> dict:
     """Step t of a teacher-forced rebuild (the true blocks order[:t] placed): the true action of
-    block order[t] moved by each offset in SCAN along ``axis`` (x, or z: the release height; a
-    negative z offset starts the block inside its support, which MuJoCo pushes it out of).  ``model``: the offset whose d (lines
+    block order[t] moved by each offset of SCANS[axis] along ``axis`` (x, or z: the release height;
+    a negative z offset starts the block inside its support, which MuJoCo pushes it out of).
+    ``chosen``: the search's best action where it aimed at this block: ``chosen_within`` says
+    whether its offset along the axis lies inside the tolerance.  ``model``: the offset whose d (lines
     6-12, to this block's own goal object ``o_goal`` (1, D)) is lowest.  ``tolerance``: the offsets
     around 0 at which MuJoCo leaves this block and every placed one within the metric's threshold
     of its goal pose (a block that tips, or knocks one down, fails).  An offset of 0 is the true
     action, so the tolerance holds it unless the true pose itself is not stable."""
-    a = np.repeat(data.true_action(blocks[order[t]])[None], len(SCAN), 0)  # (S, 8)
-    a[:, SCAN_AXES[axis]] += SCAN
+    col, offsets = SCANS[axis]
+    true = data.true_action(blocks[order[t]])
+    a = np.repeat(true[None], len(offsets), 0)  # (S, 8)
+    a[:, col] += offsets
     d = common.score(ep, a, o_goal)[0].numpy()  # (S,)
     ok = []
     for a_s in a:
         after = ep.world.drop(ep.placed, action_block(a_s), cfg.settle_steps)
         ok.append(all(b.shape == blocks[i].shape and block_error(blocks[i], b) < cfg.threshold
                       for i, b in zip(order[: t + 1], after)))
-    m = float(SCAN[int(np.argmin(d))])
-    lo = hi = len(SCAN) // 2  # offset 0
+    m = float(offsets[int(np.argmin(d))])
+    c = None if chosen is None else round(float(chosen[col] - true[col]), 3)  # the search's offset
+    lo = hi = int(np.argmin(np.abs(offsets)))  # offset 0
     if not ok[lo]:  # the true pose itself does not stay: no tolerance
-        return dict(model_offset=m, tol_lo=None, tol_hi=None, within=False)
+        return dict(model_offset=m, tol_lo=None, tol_hi=None, within=False, chosen_offset=c,
+                    chosen_within=None if c is None else False)
     while lo > 0 and ok[lo - 1]:
         lo -= 1
-    while hi < len(SCAN) - 1 and ok[hi + 1]:
+    while hi < len(offsets) - 1 and ok[hi + 1]:
         hi += 1
-    return dict(model_offset=m, tol_lo=float(SCAN[lo]), tol_hi=float(SCAN[hi]), within=bool(SCAN[lo] <= m <= SCAN[hi]))
+    t_lo, t_hi = float(offsets[lo]), float(offsets[hi])
+    return dict(model_offset=m, tol_lo=t_lo, tol_hi=t_hi, within=bool(t_lo <= m <= t_hi), chosen_offset=c,
+                chosen_within=None if c is None else bool(t_lo <= c <= t_hi))
 
 
 def scan_summary(rows: list[dict], key: str = "scan") -> dict:
     """Per set: steps, the share whose model offset lies inside the tolerance, the median
-    tolerance width and the median |model offset| (``key``: "scan" for x, "scan_z" for z).
+    tolerance width, the median |model offset|, and of the steps where the search aimed at the
+    block, how many and the share whose chosen offset lies inside (``key``: "scan" for x, "scan_z" for z).
 
     >>> scan_summary([dict(set="s", scan=dict(model_offset=0.1, tol_lo=-0.1, tol_hi=0.2, within=True))])["s"]
-    {'steps': 1, 'within': 1.0, 'tolerance_width': 0.3, 'abs_model_offset': 0.1}
+    {'steps': 1, 'within': 1.0, 'tolerance_width': 0.3, 'abs_model_offset': 0.1, 'chosen_steps': 0, 'chosen_within': None}
     """
     out = {}
     for name in dict.fromkeys(r["set"] for r in rows):
@@ -108,6 +120,8 @@ def scan_summary(rows: list[dict], key: str = "scan") -> dict:
         out[name] = dict(steps=len(sc), within=round(float(np.mean([x["within"] for x in sc])), 3),
                          tolerance_width=round(float(np.median(width)), 3),
                          abs_model_offset=round(float(np.median([abs(x["model_offset"]) for x in sc])), 3))
+        ch = [x["chosen_within"] for x in sc if x.get("chosen_within") is not None]
+        out[name].update(chosen_steps=len(ch), chosen_within=round(float(np.mean(ch)), 3) if ch else None)
     return out
 
 
@@ -150,10 +164,11 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
                 ok = any(b.shape == built.shape and block_error(b, built) < cfg.threshold for b in (blocks[i] for i in left))
                 rows.append(dict(set=set_dir.name, id=goal["id"], step=t, d_true=float(d_true[0]), d_best=best["cost"],
                                  perception_ok=bool(g_true_np[0] == k), physics_ok=bool(g_true[0] == k), best_ok=bool(ok)))
-                if cfg.scan_x:
-                    rows[-1]["scan"] = scan(ours, blocks, order, t, O_goal[[k]], cfg, "x")
-                if cfg.scan_z:
-                    rows[-1]["scan_z"] = scan(ours, blocks, order, t, O_goal[[k]], cfg, "z")
+                aimed = (cost(best["x"][None], ours)[1][0] == k
+                         and data.SHAPES[int(best["x"][plan.A_SHAPE])] == blocks[k].shape)  # the search chose block k
+                for ax, key, on in (("x", "scan", cfg.scan_x), ("z", "scan_z", cfg.scan_z)):
+                    if on:
+                        rows[-1][key] = scan(ours, blocks, order, t, O_goal[[k]], cfg, ax, best["x"] if aimed else None)
     renderer.close()
     n = max(len(rows), 1)
     blame = dict(
@@ -169,8 +184,10 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
     print(f"wrote {out / 'diagnose.json'}")
     for ax, summary in scans.items():
         for name, v in summary.items():
+            chosen = "" if v["chosen_within"] is None else f"{100 * v['chosen_within']:.0f}% of {v['chosen_steps']}"
             print(f"{ax}-scan {name:<14s} steps {v['steps']:3d}  model within tolerance {100 * v['within']:.0f}%  "
-                  f"tolerance width {v['tolerance_width']:.2f}  |model offset| {v['abs_model_offset']:.2f}")
+                  f"tolerance width {v['tolerance_width']:.2f}  |model offset| {v['abs_model_offset']:.2f}  "
+                  f"search's choice within tolerance {chosen or '-'}")
     print(f"diagnose --search {cfg.search} steps {len(rows)}  " + "  ".join(f"{k} {100 * v:.0f}%" for k, v in blame.items()))
     return blame
 

@@ -93,6 +93,8 @@ def test_diagnose_with_the_shipped_model_blames_neither_perception_nor_physics(t
     assert all(s["scan"]["tol_lo"] is not None and s["scan"]["tol_lo"] <= 0 <= s["scan"]["tol_hi"] for s in steps), steps
     assert saved["scan_x"]["bridge"]["steps"] == 5 and saved["scan_z"]["bridge"]["steps"] == 5
     assert all(s["scan_z"]["tol_lo"] is not None and s["scan_z"]["tol_lo"] <= 0 <= s["scan_z"]["tol_hi"] for s in steps)
+    chosen = [s["scan"] for s in steps if s["scan"]["chosen_offset"] is not None]  # where the search chose that block
+    assert all(c["chosen_within"] == (c["tol_lo"] <= c["chosen_offset"] <= c["tol_hi"]) for c in chosen), chosen
     assert [s["step"] for s in steps] == [0, 1, 2, 3, 4]  # one per goal block, bottom up
     assert all(s["d_true"] > 0 for s in steps)  # our render of a true action is not the goal png's pixels
     assert all(s["perception_ok"] and s["physics_ok"] for s in steps), steps
