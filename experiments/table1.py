@@ -9,7 +9,8 @@ Every entry of --table-methods, METHOD or METHOD:SEARCH (plan.py's --search for 
 and one markdown table is printed and written to --table-out, with a json of its cells and config
 and the accuracy-vs-threshold plot (TABLE_accuracy.png) beside it.  One row per entry: successes
 per set, seconds per action, and the closed-loop first errors of its failed builds
-(experiments/closed_loop.py).  ``savp`` in --table-methods adds the column that
+(experiments/closed_loop.py).  ``--order bottom-up`` (plan.py's line-14 order, not the paper's)
+applies to every row and is named in each row and folder.  ``savp`` in --table-methods adds the column that
 ``python -m experiments.unet_baseline --table`` built (read from --savp-dir; experiments/unet_baseline.py).  The
 default goes under runs/; ``--table-out results/table1.md`` refreshes the committed table.  The
 bare command runs No physics and Ours on 3 goals per set (about 5 minutes on 2 cores).

@@ -18,7 +18,8 @@ at the paper's budget with the per-goal search, once, to report and never to cho
 
     python -m experiments.validate results/o2p2_medium.pt --first 30 --iters 5 --samples 1000 --search per-goal --out runs/test_split
 
-``order-error builds`` counts builds with a step aimed at a goal block whose support no earlier step
+``--order bottom-up`` (or ``model``) builds them with plan.py's line-14 order of that name, and the
+run's folder and line say so.  ``order-error builds`` counts builds with a step aimed at a goal block whose support no earlier step
 aimed at (experiments/closed_loop.py).  The lines are also appended to OUT/validation.jsonl.  The
 checkpoints are the positional arguments; each is read before anything is built, and a file that
 is not one is refused by name.
