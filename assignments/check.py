@@ -19,7 +19,7 @@ import math
 import sys
 import time
 import traceback
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -74,11 +74,6 @@ def forbid(obj, name: str, msg: str, on: bool = True):
         yield
     finally:
         setattr(obj, name, old)
-
-
-@contextmanager
-def _nothing():
-    yield
 
 
 def close(a, b, tol: float = 1e-5) -> bool:
@@ -198,7 +193,7 @@ def check_1(sol, reference: bool) -> list[str]:
     with torch.no_grad():
         want_all, want = ref(O), ref(O, valid)
         trans, self_pair = ref.f_trans(O), ref.f_interact(torch.cat([O, O], -1))
-    guard = no_code_from(physics.__file__, "your forward ran the reference's code: " + nope) if not reference else _nothing()
+    guard = no_code_from(physics.__file__, "your forward ran the reference's code: " + nope) if not reference else nullcontext()
     with forbid(physics.Physics, "forward", nope, on=not reference), guard:
         out_all = run(O, None)
         shape_of(out_all, (3, 4, D), "O_bar = forward(O, None)")
