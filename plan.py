@@ -105,9 +105,9 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
     extra_cost      (actions (M, 8), o_m (M, D), o_bar (M, D), goal_index (M,) numpy ints into the
                     original S_goal / O_goal rows) -> torch or numpy (M,): added to d_m before line
                     14 (so CEM minimises the sum as well; the Sawyer's pixel terms, sawyer_sim.py)
-    order           (remaining (list of O_goal rows), O_goal (N, D), O_curr (n, D)) -> the rows that
-                    may go next (``line14_order``, --order bottom-up): lines 11-14 look only
-                    at those (None: all of them, the paper's greedy line 14)
+    order           remaining (list of O_goal rows) -> the rows that may go next (``line14_order``,
+                    --order bottom-up): lines 11-14 look only at those (None: all of them, the
+                    paper's greedy line 14)
     choose          (a_all (M', 8), d_all (M',), g_all (M',), rescore, O_goal) -> m*: line 14 over every
                     sample scored, where rescore(a (R, 8)) -> (o_m, o_bar) (R, D) runs lines 6-10 again
                     (``model_choice``, --order model; None: m* = argmin_m d_m)
@@ -121,7 +121,7 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
     while remaining:  # 2: while O_goal is nonempty
         S_curr = segment_placed()  # 3: segment the objects already placed   (n, ...)
         O_curr = percept(S_curr[None])[0]  # 8 (its S_curr part), encoded once per step   (n, D)
-        eligible = list(remaining if order is None else order(list(remaining), O_goal, O_curr))  # 14 (--order): who may go next
+        eligible = list(remaining if order is None else order(list(remaining)))  # 14 (--order): who may go next
         O_left = O_goal[eligible]  # (R, D)
         scored = []  # every (a_m, d_m, g_m) of this step
 
@@ -240,7 +240,7 @@ def line14_order(order: str, masks: np.ndarray):
         return None  # 14: m* = argmin_m d_m over every goal object left (the paper; model: ``model_choice``)
     low = lowest_rows(np.asarray(masks, bool))  # (N,)
 
-    def eligible(remaining: list[int], O_goal=None, O_curr=None) -> list[int]:
+    def eligible(remaining: list[int]) -> list[int]:
         lowest = max(low[k] for k in remaining)  # the lowest goal segment left (rows grow downward)
         return [k for k in remaining if low[k] >= lowest - LOW_ROWS]  # 14: only those within LOW_ROWS of it
 
@@ -248,6 +248,17 @@ def line14_order(order: str, masks: np.ndarray):
 
 
 W_ORDER = 10.0  # --order model: the weight of the predicted movement (pixel_terms' units)
+
+
+def goal_scale(O_goal: torch.Tensor) -> float:
+    """c, the mean distance between the goal's object vectors (O_goal (N, D); one object: its norm),
+    which puts pixel terms in the units of d_m whatever the model's scale (``model_choice``,
+    ``sawyer_sim.pixel_terms``).
+
+    >>> goal_scale(torch.tensor([[0.0, 0.0], [3.0, 4.0]])), goal_scale(torch.tensor([[3.0, 4.0]]))
+    (5.0, 5.0)
+    """
+    return float(torch.pdist(O_goal).mean()) if len(O_goal) > 1 else float(O_goal.norm(dim=1).mean())
 
 
 def model_choice(f_render, w: float = W_ORDER):
@@ -277,8 +288,7 @@ def model_choice(f_render, w: float = W_ORDER):
         o_m, o_bar = rescore(a_all[cand])  # lines 6-10 again, for these R actions   (R, D) each
         I = f_render(torch.cat([o_m, o_bar])[:, None])[0].double()  # f_render(o_m), f_render(o_bar)   (2R, 3, 64, 64)
         move = ((I[:len(cand)] - I[len(cand):]) ** 2).mean((1, 2, 3)).numpy()  # (R,)
-        c = float(torch.pdist(O_goal.double()).mean()) if len(O_goal) > 1 else float(O_goal.double().norm(dim=1).mean())
-        return int(cand[np.argmin(d_all[cand] + w * c * move)])
+        return int(cand[np.argmin(d_all[cand] + w * goal_scale(O_goal.double()) * move)])
 
     return choose
 
@@ -463,11 +473,16 @@ def search_actions(kind: str, cost_fn, R: int, dist, rng: np.random.Generator, i
     """
     if kind == "cem":
         return [cem(cost_fn, dist, rng, iters, samples, elite_frac)]
-    if kind not in SEARCHES:
-        raise UserError(f"unknown --search {kind!r}: use one of {', '.join(SEARCHES)}")
+    check_search(kind)
     check_split(kind, samples, R)
     split = [samples // R + (i < samples % R) for i in range(R)]  # the round's samples, shared out
     return [cem(lambda x, r=r: cost_fn(x, r), dist, rng, iters, m, elite_frac) for r, m in enumerate(split)]
+
+
+def check_search(kind: str) -> str:
+    if kind not in SEARCHES:
+        raise UserError(f"unknown --search {kind!r}: use one of {', '.join(SEARCHES)}")
+    return kind
 
 
 def check_split(kind: str, samples: int, n: int) -> None:
@@ -742,8 +757,7 @@ def check_config(cfg: PlanConfig) -> None:
         raise UserError(f"--goals random:K needs a number of goals K, got {cfg.goals!r}")
     if cfg.limit < 0:
         raise UserError(f"--limit must be 0 (all goals) or a positive number, got {cfg.limit}")
-    if cfg.search not in SEARCHES:
-        raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(SEARCHES)}")
+    check_search(cfg.search)
     check_order(cfg.order)
     if cfg.order == "model" and cfg.method in ORACLES:
         raise UserError(f"--order model needs the learned f_render, which {cfg.method} has not: use --order greedy "

@@ -505,7 +505,7 @@ def pixel_terms(f_render, O_goal: torch.Tensor, S_goal: torch.Tensor, w_obs: flo
     >>> _ = cost(None, o_m, o_bar.clone(), np.array([1, 0])); calls   # a new batch renders again
     [2, 2]
     """
-    c = float(torch.pdist(O_goal).mean()) if len(O_goal) > 1 else float(O_goal.norm(dim=1).mean())
+    c = plan.goal_scale(O_goal)
     cache = dict(o_bar=None, R={})  # sample index -> (f_render(o_bar), f_render(o_m)) for the last o_bar
 
     def rendered(o_m, o_bar, best):  # (k,) -> R_bar, R_m (k, 3, 64, 64), reusing the last call's renders

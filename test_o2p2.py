@@ -588,7 +588,7 @@ def test_algorithm1_order_hook_restricts_line_14_to_the_eligible_goal_objects():
     candidates = np.array([[0, 0.1, 0.0, 0, 0, 0, 0, 0], [0, 5.0, 5.0, 0, 0, 0, 0, 0]])
     asked = []
 
-    def order(remaining, O_goal, O_curr):  # goal 1 may go only once goal 0 is placed
+    def order(remaining):  # goal 1 may go only once goal 0 is placed
         asked.append(list(remaining))
         return [0] if 0 in remaining else remaining
 

@@ -119,14 +119,14 @@ def load_records(folder) -> list[dict]:
 def line(s: dict) -> str:
     fe = s["first_error"]
     n = max(s["failed"], 1)
-    return (f"closed-loop builds {s['builds']}  failed {s['failed']}  ended by an out-of-order step {s['first_error']['order']}  first error: "
+    return (f"closed-loop builds {s['builds']}  failed {s['failed']}  ended by an out-of-order step {fe['order']}  first error: "
             + "  ".join(f"{k} {fe[k]} ({100 * fe[k] / n:.0f}%)" for k in LABELS)
             + f"  |  builds with an out-of-order step {s['builds_with_order_error']}/{s['builds']}"
             + f"  |  failed builds holding a block of the wrong shape {s['failed_with_wrong_shape']}/{s['failed']}")
 
 
-def search_of(folder, key: str = "search", default: str = "cem") -> str:
-    """The --search (or another plan.py flag, ``key``) a plan.py run used, from its summary*.json
+def flag_of(folder, key: str = "search", default: str = "cem") -> str:
+    """The plan.py flag ``key`` (--search, --order) a plan.py run used, from its summary*.json
     (runs made before the flag existed: ``default``)."""
     for p in sorted(Path(folder).glob("summary*.json")):
         return json.loads(p.read_text()).get(key, default)
@@ -146,7 +146,7 @@ def teacher_forced_line(path) -> str:
 
 def report(folders, diagnose_paths=(), threshold: float = 0.2) -> list[str]:
     """One closed-loop line per plan.py run folder (with its search and order), then the teacher-forced lines."""
-    out = [f"closed-loop --search {search_of(f)} --order {search_of(f, 'order', 'greedy')} ({f}): "
+    out = [f"closed-loop --search {flag_of(f)} --order {flag_of(f, 'order', 'greedy')} ({f}): "
            + line(shares(load_records(f), threshold)) for f in folders]
     return out + [teacher_forced_line(p) for p in diagnose_paths]
 

@@ -432,8 +432,7 @@ def main(argv=None):
     cfg = util.cli(SawyerEvalConfig, PRESETS, argv, description=__doc__.split("\n")[0])
     if cfg.iters < 1 or cfg.samples < 2 or not 0 < cfg.extra_frac <= 1:
         raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
-    if cfg.search not in plan.SEARCHES:
-        raise UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(plan.SEARCHES)}")
+    plan.check_search(cfg.search)
     plan.check_order(cfg.order)
     if cfg.seeds:
         parse_seeds(cfg.seeds)  # a bad list is refused before anything runs

@@ -129,9 +129,8 @@ def split_positional(argv: list[str]) -> tuple[list[str], list[str]]:
 def main(argv=None):
     ckpts, flags = split_positional(sys.argv[1:] if argv is None else argv)
     cfg = util.cli(ValidateConfig, {}, flags, description=__doc__.split("\n")[0])
+    plan.check_search(cfg.search)
     plan.check_order(cfg.order)
-    if cfg.search not in plan.SEARCHES:
-        raise util.UserError(f"unknown --search {cfg.search!r}: use one of {', '.join(plan.SEARCHES)}")
     if not ckpts:
         raise util.UserError("name one or more checkpoints, e.g. python -m experiments.validate results/o2p2_medium.pt")
     for c in ckpts:  # every candidate, before anything is built: "no checkpoint at ..." or "... is not an O2P2 checkpoint"
