@@ -10,9 +10,10 @@ every ordered pair, both MLPs with two hidden layers (512 at paper size, ReLU). 
 prediction of the *steady state* after simulating physics indefinitely, not a rollout.
 
 Batched over scenes with a variable number of objects: O is padded to N objects and ``valid``
-(B, N) says which are real.  Padded objects take part in no sum (picked out with torch.where, so
-even inf or NaN there stays out: a 0/1 mask would make inf * 0 = nan) and are returned unchanged,
-so whatever a padded slot holds changes nothing.  The sum over j makes f_physics permutation-equivariant.
+(B, N) says which are real.  Padded objects take part in no sum (the MLPs read them as 0 and the
+pairs are picked with torch.where, so even inf or NaN there stays out of the output and of the
+gradients: a 0/1 mask would make inf * 0 = nan) and are returned unchanged, so whatever a padded
+slot holds changes nothing.  The sum over j makes f_physics permutation-equivariant.
 
 Letters: B scenes, N objects per scene (padded), D object size, Hd hidden size.
 """
@@ -45,9 +46,15 @@ class Physics(nn.Module):
 
     A padded object changes nothing, and is itself left as it was:
 
-    >>> O2 = O.clone(); O2[0, 3] = 100.0
-    >>> torch.allclose(f(O2, valid)[0, :3], O_bar[0, :3]), torch.equal(f(O2, valid)[0, 3], O2[0, 3])
+    >>> O2 = O.clone(); O2[0, 3] = float("inf")
+    >>> torch.equal(f(O2, valid)[0, :3], O_bar[0, :3]), torch.equal(f(O2, valid)[0, 3], O2[0, 3])
     (True, True)
+
+    and the parameters' gradients stay finite, inf in a padded slot or not:
+
+    >>> f(O2, valid)[valid].sum().backward()
+    >>> all(bool(p.grad.isfinite().all()) for p in f.parameters())
+    True
     """
 
     def __init__(self, D: int = 256, hidden: int = 512):
@@ -59,12 +66,13 @@ class Physics(nn.Module):
         B, N, D = O.shape
         if valid is None:
             valid = torch.ones(B, N, dtype=torch.bool, device=O.device)
-        o_k = O.unsqueeze(2).expand(B, N, N, D)  # (B, N, N, D): row k
-        o_j = O.unsqueeze(1).expand(B, N, N, D)  # (B, N, N, D): column j
+        O_in = torch.where(valid.unsqueeze(-1), O, 0.0)  # padded slots read as 0: inf there reaches no MLP, nor its gradients
+        o_k = O_in.unsqueeze(2).expand(B, N, N, D)  # (B, N, N, D): row k
+        o_j = O_in.unsqueeze(1).expand(B, N, N, D)  # (B, N, N, D): column j
         pair = self.f_interact(torch.cat([o_k, o_j], -1))  # (B, N, N, D) = f_interact(o_k, o_j)
         not_self = ~torch.eye(N, dtype=torch.bool, device=O.device)  # j != k
         w = (valid.unsqueeze(2) & valid.unsqueeze(1) & not_self).unsqueeze(-1)  # (B, N, N, 1)
-        O_bar = self.f_trans(O) + torch.where(w, pair, 0.0).sum(2) + O  # o_bar_k = f_trans(o_k) + sum_{j!=k} f_interact(o_k, o_j) + o_k
+        O_bar = self.f_trans(O_in) + torch.where(w, pair, 0.0).sum(2) + O_in  # o_bar_k = f_trans(o_k) + sum_{j!=k} f_interact(o_k, o_j) + o_k
         return torch.where(valid.unsqueeze(-1), O_bar, O)  # padded objects pass through untouched
 
     def first(self, O: torch.Tensor) -> torch.Tensor:

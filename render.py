@@ -47,9 +47,16 @@ def composite(A: torch.Tensor, H: torch.Tensor, valid: torch.Tensor | None = Non
 
     >>> composite(A, H, valid=torch.tensor([[True, False]]))[0, 0].tolist()
     [[0.0, 0.0], [0.0, 0.0]]
+
+    whatever its image holds, inf included:
+
+    >>> composite(A.masked_fill(A > 0.5, float("inf")), H, valid=torch.tensor([[True, False]]))[0, 0].tolist()
+    [[0.0, 0.0], [0.0, 0.0]]
     """
     if valid is not None:
-        H = H.masked_fill(~valid[:, :, None, None, None], float("inf"))  # padded: weight 0
+        pad = ~valid[:, :, None, None, None]  # (B, N, 1, 1, 1)
+        H = H.masked_fill(pad, float("inf"))  # padded: weight 0
+        A = A.masked_fill(pad, 0.0)  # and no value: 0 * inf would be nan
     w = torch.softmax(-H, dim=1)  # (B, N, 1, h, w): w_k = exp(-H_k) / sum_j exp(-H_j)
     return (w * A).sum(1)  # (B, 3, h, w): I_hat(p) = sum_k w_k(p) A_k(p)
 
