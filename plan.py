@@ -201,9 +201,19 @@ ORDERS = ("greedy", "bottom-up", "model")
 LOW_ROWS = 6  # bottom-up: within this many pixel rows (about half a block) of the lowest goal segment left
 
 
-def check_order(order: str) -> str:
+def check_order(order: str, weight: float = 0.0) -> str:
+    """``order`` when it is one of ORDERS and ``weight`` (--order-weight) is not negative, else one line.
+
+    >>> check_order("model", -1.0)
+    Traceback (most recent call last):
+    ...
+    util.UserError: --order-weight must be 0 or more: it charges each goal object's best sample for the movement f_physics predicts (a negative weight would reward it); got -1
+    """
     if order not in ORDERS:
         raise UserError(f"unknown --order {order!r}: use one of {', '.join(ORDERS)}")
+    if not weight >= 0:
+        raise UserError(f"--order-weight must be 0 or more: it charges each goal object's best sample for the movement "
+                        f"f_physics predicts (a negative weight would reward it); got {weight:g}")
     return order
 
 
@@ -758,7 +768,7 @@ def check_config(cfg: PlanConfig) -> None:
     if cfg.limit < 0:
         raise UserError(f"--limit must be 0 (all goals) or a positive number, got {cfg.limit}")
     check_search(cfg.search)
-    check_order(cfg.order)
+    check_order(cfg.order, cfg.order_weight)
     if cfg.order == "model" and cfg.method in ORACLES:
         raise UserError(f"--order model needs the learned f_render, which {cfg.method} has not: use --order greedy "
                         f"or bottom-up")

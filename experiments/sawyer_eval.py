@@ -433,7 +433,7 @@ def main(argv=None):
     if cfg.iters < 1 or cfg.samples < 2 or not 0 < cfg.extra_frac <= 1:
         raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
     plan.check_search(cfg.search)
-    plan.check_order(cfg.order)
+    plan.check_order(cfg.order, cfg.order_weight)
     if cfg.seeds:
         parse_seeds(cfg.seeds)  # a bad list is refused before anything runs
     builds = not (cfg.make_goals or cfg.probe_segments or cfg.true_actions or cfg.diagnose_shapes)

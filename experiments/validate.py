@@ -130,7 +130,7 @@ def main(argv=None):
     ckpts, flags = split_positional(sys.argv[1:] if argv is None else argv)
     cfg = util.cli(ValidateConfig, {}, flags, description=__doc__.split("\n")[0])
     plan.check_search(cfg.search)
-    plan.check_order(cfg.order)
+    plan.check_order(cfg.order, cfg.order_weight)
     if not ckpts:
         raise util.UserError("name one or more checkpoints, e.g. python -m experiments.validate results/o2p2_medium.pt")
     for c in ckpts:  # every candidate, before anything is built: "no checkpoint at ..." or "... is not an O2P2 checkpoint"
