@@ -172,6 +172,23 @@ def test_off_support_drops_sit_beside_a_block_centre_and_zero_keeps_the_original
     assert rc == 2 and "--off-support is a share" in log and "Traceback" not in log
 
 
+def test_behind_support_drops_sit_on_a_stack_off_it_in_depth_and_zero_keeps_the_original_draws(tmp_path):
+    w = data.World(data.K)
+    a = data.sample_pair(w, np.random.default_rng([0, 3]))
+    b = data.sample_pair(w, np.random.default_rng([0, 3]), behind_support=0.0)
+    np.testing.assert_array_equal(a["I1"], b["I1"])  # the flag off draws exactly what the original rule drew
+    fell = []
+    for i in range(8):
+        p = data.sample_pair(w, np.random.default_rng([3, i]), behind_support=1.0)
+        h = p["S0"][0].pos  # the held block where it was let go: above a resting block (raised past any in the way), within 0.15 in x, 0.7 in depth
+        assert any(abs(h[0] - r.pos[0]) <= 0.16 and abs(h[1] - r.pos[1]) <= 0.71 and h[2] - r.pos[2] >= 0.75
+                   for r in p["S0"][1:]), (h, [r.pos for r in p["S0"][1:]])
+        fell.append(np.linalg.norm(p["S1"][0].pos[:2] - h[:2]) > 0.3)
+    assert 0 < sum(fell) < 8, fell  # some topple off the front or back, some stay
+    rc, log = run("data.py", "--n", "4", "--behind-support", "-1", "--out", str(tmp_path / "o"))
+    assert rc == 2 and "--behind-support is a share" in log and "Traceback" not in log
+
+
 def test_random_goal_takes_its_shapes_and_leaves_the_world_cache_whole():
     g = data.random_goal(np.random.default_rng(3), 3, shapes=("cube", "horizontal_rectangle"))
     assert {b.shape for b in g["blocks"]} <= {"cube", "horizontal_rectangle"} and len(g["blocks"]) == 3
@@ -282,6 +299,9 @@ def test_probes_on_hand_made_cases(tiny_data, tmp_path):
         torch.nn.init.zeros_(f[-1].weight), torch.nn.init.zeros_(f[-1].bias)
     probe = train.evaluate(model, pairs, np.arange(16), "cpu")["probe"]
     assert abs(probe["held_ratio"] - 1.0) < 1e-4, probe  # physics that does nothing moves nothing
+    moved = np.linalg.norm(pairs.pos1[:16, 0, :2] - pairs.pos0[:16, 0, :2], axis=-1)  # the fall probe's split, by the poses
+    assert probe.get("straight_n", 0) + probe.get("moved_n", 0) <= 16 and probe.get("straight_n", 0) <= (moved < 0.1).sum(), probe
+    assert all(abs(probe[k] - 1.0) < 1e-4 for k in ("straight_held_ratio", "moved_held_ratio") if k in probe), probe
     pairs.I1, pairs.M1 = pairs.I0, pairs.M0  # nothing moves: then p_k = o_k = o_bar_k for every block
     probe = train.evaluate(model, pairs, np.arange(16), "cpu")["probe"]
     assert probe["match_all"] == 1.0 and probe["match_held"] == 1.0, probe
@@ -303,7 +323,8 @@ def test_training_run_saves_resumes_inits_and_refuses(tiny_data, tmp_path):
     cfg = tiny_cfg(data=str(tiny_data), out=str(tmp_path / "run"), heldout=8, batch=8, steps=40, eval_every=20,
                    warmup=5, save_every=1e9, export=str(tmp_path / "w.pt"))
     metrics = train.train(cfg)
-    assert set(metrics["probe"]) == {"held_ratio", "match_held", "match_all", "colour_err"}
+    split = {f"{a}_{b}" for a in ("straight", "moved") for b in ("held_ratio", "match_held", "n")}  # the fall probe, where it has pairs
+    assert {"held_ratio", "match_held", "match_all", "colour_err"} <= set(metrics["probe"]) <= {"held_ratio", "match_held", "match_all", "colour_err"} | split
     run_dir = Path(cfg.out)
     for f in ("ckpt.pt", "best.pt", "config.json", "metrics.json", "grid.png", "loss.png", "metrics.jsonl"):
         assert (run_dir / f).exists(), f

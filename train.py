@@ -52,6 +52,9 @@ dataset's M1 masks, and p_k = f_percept(s1_k) is "where perception puts block k 
     match_held  share of held blocks whose o_bar_0 is nearer (L2) to p_0 than to any other p_j of its scene
     match_all   the same over all blocks k: argmin_j ||o_bar_k - p_j|| == k
     colour_err  mean over blocks of |mean RGB of I1_hat inside M1_k - mean RGB of I1 inside M1_k|, 0-255
+    straight_* / moved_*   held_ratio and match_held over the straight drops only (the held block's
+                x, y moved less than 0.1 from I0 to I1) and over the held blocks that slid, tipped or
+                fell (moved more than 0.3), where the dataset stores the poses
 Blocks with an empty M1 (hidden in I1) take no part in any probe.
 
 Letters: B scenes in a batch, N objects per scene (the fullest scene of the batch; the others are
@@ -376,7 +379,7 @@ def evaluate(model: O2P2, pairs: Pairs, idx: np.ndarray, device, precision: str 
     was_training = model.training
     model.eval()
     sums = dict(mse_I0=0.0, mse_I1=0.0, mse_I1_nophysics=0.0, mse_I1_copyI0=0.0)
-    ratios, hit_held, hit_all, colour = [], [], [], []
+    ratios, hit_held, hit_all, colour, dxy = [], [], [], [], []
     for i in range(0, len(idx), batch):
         b = pairs.batch(idx[i:i + batch], device, with_S1=pairs.M1 is not None)
         with autocast(device, precision):
@@ -394,6 +397,9 @@ def evaluate(model: O2P2, pairs: Pairs, idx: np.ndarray, device, precision: str 
         seen = b["valid"] & (area > 0)  # (B, N): blocks that take part
         r = (O_bar[:, 0] - P[:, 0]).norm(dim=-1) / (O[:, 0] - P[:, 0]).norm(dim=-1)  # ||o_bar_0 - p_0|| / ||o_0 - p_0||
         ratios.append(r[seen[:, 0]])
+        if pairs.pos0 is not None:  # how far the held block moved across, I0 -> I1   (B,)
+            j = idx[i:i + batch]
+            dxy.append(torch.from_numpy(np.linalg.norm(pairs.pos1[j, 0, :2] - pairs.pos0[j, 0, :2], axis=-1))[seen[:, 0].cpu()])
         dist = torch.cdist(O_bar, P).masked_fill(~seen[:, None, :], float("inf"))  # (B, N, N): ||o_bar_k - p_j||
         hit = dist.argmin(-1) == torch.arange(O.shape[1], device=O.device)  # (B, N): nearest p_j is its own
         hit_held.append(hit[:, 0][seen[:, 0]].float())
@@ -405,6 +411,12 @@ def evaluate(model: O2P2, pairs: Pairs, idx: np.ndarray, device, precision: str 
     if ratios:
         metrics["probe"] = dict(held_ratio=torch.cat(ratios).median().item(), match_held=torch.cat(hit_held).mean().item(),
                                 match_all=torch.cat(hit_all).mean().item(), colour_err=torch.cat(colour).mean().item())
+        if dxy:  # the fall probe: straight drops against held blocks that slid, tipped or fell
+            r, h, m = torch.cat(ratios).cpu(), torch.cat(hit_held).cpu(), torch.cat(dxy)
+            for name, sel in (("straight", m < 0.1), ("moved", m > 0.3)):
+                if sel.any():
+                    metrics["probe"].update({f"{name}_held_ratio": r[sel].median().item(), f"{name}_match_held": h[sel].mean().item(),
+                                             f"{name}_n": float(sel.sum())})
     return metrics
 
 
@@ -412,7 +424,7 @@ def report(metrics: dict) -> str:
     """The probe line (when there are probes) and the heldout line, which stays last."""
     lines = []
     if "probe" in metrics:
-        lines.append("probe " + "  ".join(f"{k} {v:.3f}" for k, v in metrics["probe"].items()))
+        lines.append("probe " + "  ".join(f"{k} {v:.0f}" if k.endswith("_n") else f"{k} {v:.3f}" for k, v in metrics["probe"].items()))
     lines.append("heldout " + "  ".join(f"{k} {v:.5f}" for k, v in metrics.items() if k != "probe"))
     return "\n".join(lines)
 
@@ -460,6 +472,7 @@ class Pairs:
         self.folder = folder
         self.I0, self.I1, self.M0, self.valid = d["I0"], d["I1"], d["M0"], d["valid"]
         self.M1 = d.get("M1")  # the masks of I1: the probes need them
+        self.pos0, self.pos1 = d.get("pos0"), d.get("pos1")  # (P, K, 3) poses, where stored: the probe's split
         self.n = len(self.I0)
 
     def batch(self, idx, device, with_S1: bool = False) -> dict:

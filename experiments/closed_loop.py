@@ -14,13 +14,27 @@ one label:
 
     order      g_t rests on a goal block that no earlier step aimed at (placed before its support)
     shape      the block placed at step t is not g_t's shape
-    placement  the right shape, but block_error(built_t, goal_{g_t}) >= threshold, mostly position
-    colour     the same, mostly colour (the rgb term of block_error is the larger)
+    fell       the right shape, but block_error(built_t, goal_{g_t}) >= threshold, mostly position,
+               and the block settled more than half a block (0.4) away from where it was released:
+               0.4 across (x, y), or 0.4 below both its release and its goal height (it tipped,
+               slid or fell off, or was knocked down later)
+    missed     the same, but it rests where it was released: the place itself was wrong
+
+A block that fell is then replayed in MuJoCo (``support_off``): its goal block dropped at exactly
+its goal pose onto the blocks as they were built below it.  If that falls too, the blocks below
+were off (within the metric's threshold, but not where this block needs them), and no better
+release of this block alone would have stood; if it stands, this block's own release was wrong.
+    colour     the right place, mostly colour (the rgb term of block_error is the larger)
 
 "Rests on": goal block k's bottom is within ``tol`` of goal block j's top, and their axis-aligned
 footprints (half sizes from data.HALF, yaw ignored) overlap.  The built blocks are read in their
 final state, so a block knocked off later is charged to the step that placed it.  A failed build
 whose steps all pass these checks is labelled ``other`` (the final greedy matching disagrees).
+
+The depth line reads every step of every build: the correlation of the action's y (depth) with its
+goal block's y, by the goal block's height (floor z < 0.3, middle 0.3-1.2, above 1.2), the mean
+y - goal y there (negative: behind the goal), and of the blocks that fell, how many were released
+more than 0.3 behind their goal.
 """
 from __future__ import annotations
 
@@ -34,7 +48,9 @@ import numpy as np
 import util
 from data import HALF, Block
 
-LABELS = ("order", "shape", "placement", "colour", "other")
+LABELS = ("order", "shape", "fell", "missed", "colour", "other")
+HALF_BLOCK = 0.4  # "fell": settled more than this from where it was released
+BANDS = (("floor", -9.0, 0.3), ("middle", 0.3, 1.2), ("above 1.2", 1.2, 99.0))  # goal heights of the depth line
 
 
 def supports(blocks: list[Block], tol: float = 0.15) -> list[set[int]]:
@@ -64,6 +80,35 @@ def out_of_order(goal: list[Block], aimed: list[int]) -> list[bool]:
     return [bool(below[g] - set(aimed[:t])) for t, g in enumerate(aimed)]
 
 
+def fell(action: dict, built: Block, goal: Block) -> bool:
+    """Did the block settle more than half a block from its release: 0.4 across, or 0.4 below both
+    the release and the goal height?
+
+    >>> goal = Block("cube", [0, 0, 1.5])
+    >>> fell(dict(x=0, y=-0.4, z=1.5), Block("cube", [0, -1.9, -0.1]), goal)   # toppled backward to the floor
+    True
+    >>> fell(dict(x=0.5, y=0, z=1.5), Block("cube", [0.5, 0, 1.5]), goal)      # rests where it was released
+    False
+    """
+    dxy = np.hypot(built.pos[0] - action["x"], built.pos[1] - action["y"])
+    return bool(dxy > HALF_BLOCK or built.pos[2] < min(action["z"], goal.pos[2]) - HALF_BLOCK)
+
+
+def support_off(r: dict, t: int) -> bool:
+    """Would step t's goal block fall too if dropped at exactly its goal pose onto the blocks built
+    before it (read in their final state)?  The replay of a block that fell.
+
+    >>> goal = [Block("cube", [0, 0, -0.1]), Block("cube", [0, 0, 0.7])]
+    >>> r = dict(goal=[b.to_json() for b in goal], actions=[dict(goal_object=0), dict(goal_object=1)])
+    >>> support_off(dict(r, built=[goal[0].to_json()]), 1), support_off(dict(r, built=[Block("cube", [0.6, 0, -0.1]).to_json()]), 1)
+    (False, True)
+    """
+    from data import scene_world
+    g = Block(**r["goal"][int(r["actions"][t]["goal_object"])])
+    after = scene_world(len(r["goal"]) + 1).drop([Block(**b) for b in r["built"][:t]], g)[-1]
+    return bool(np.hypot(*(after.pos[:2] - g.pos[:2])) > HALF_BLOCK or after.pos[2] < g.pos[2] - HALF_BLOCK)
+
+
 def classify_build(r: dict, threshold: float = 0.2) -> dict:
     """A build record (plan.py's SET/ID.json) -> dict(label, step); label None for a success.
 
@@ -91,21 +136,66 @@ def classify_build(r: dict, threshold: float = 0.2) -> dict:
             return dict(label="shape", step=t)
         e_pos, e_rgb = float(np.mean((a.pos - b.pos) ** 2)), float(np.mean((a.rgb - b.rgb) ** 2))
         if e_pos + e_rgb >= threshold:
-            return dict(label="placement" if e_pos >= e_rgb else "colour", step=t)
+            if e_pos < e_rgb:
+                return dict(label="colour", step=t)
+            a = r["actions"][t]
+            moved = "x" in a and fell(a, built[t], b)  # records without the action's pose: "missed"
+            return dict(label="fell" if moved else "missed", step=t)
     return dict(label="other", step=None)
 
 
 def shares(records: list[dict], threshold: float = 0.2) -> dict:
     """Counts of first-error labels over failed builds, how many builds hold any out-of-order step,
     and how many failed builds end with a block of the wrong shape (``shapes_ok`` false)."""
-    labels = Counter(classify_build(r, threshold)["label"] for r in records)
+    first = [classify_build(r, threshold) for r in records]
+    labels = Counter(c["label"] for c in first)
+    off = sum(support_off(r, c["step"]) for r, c in zip(records, first) if c["label"] == "fell")
     has_order = [any(out_of_order([Block(**b) for b in r["goal"]], [int(a["goal_object"]) for a in r["actions"]]))
                  for r in records]  # one check per build, shared by both counts below
     failed = len(records) - labels.pop(None, 0)
     return dict(builds=len(records), failed=failed, first_error={k: labels.get(k, 0) for k in LABELS},
                 builds_with_order_error=sum(has_order),
                 built_with_order_error=sum(r["success"] and o for r, o in zip(records, has_order)),
-                failed_with_wrong_shape=sum(not r["success"] and not r.get("shapes_ok", True) for r in records))
+                failed_with_wrong_shape=sum(not r["success"] and not r.get("shapes_ok", True) for r in records),
+                fell_support_off=off)
+
+
+def depth(records: list[dict]) -> dict:
+    """The depth line's figures over every step of ``records`` (those that carry the action's pose):
+    per band of goal height, n, the correlation of the action's y with the goal's y and the mean
+    y - goal y; and the fallen blocks, with how many were released more than 0.3 behind their goal.
+
+    >>> g = [Block("cube", [0, -0.2, -0.1]), Block("cube", [0, -0.3, 1.5])]
+    >>> acts = [dict(x=0, y=-0.2, z=-0.1, goal_object=0), dict(x=0, y=-0.7, z=1.5, goal_object=1)]
+    >>> r = dict(goal=[b.to_json() for b in g], built=[g[0].to_json(), Block("cube", [0, -1.9, -0.1]).to_json()], actions=acts)
+    >>> d = depth([r]); d["fallen"], d["fallen_behind"], d["bands"]["above 1.2"]["dy"]
+    (1, 1, -0.4)
+    """
+    ys, fallen, behind = [], 0, 0
+    for r in records:
+        goal, built = [Block(**b) for b in r["goal"]], [Block(**b) for b in r["built"]]
+        for t, a in enumerate(r["actions"]):
+            if "y" not in a:
+                continue
+            g = goal[int(a["goal_object"])]
+            ys.append((float(a["y"]), float(g.pos[1]), float(g.pos[2])))
+            if t < len(built) and fell(a, built[t], g):
+                fallen += 1
+                behind += float(a["y"]) - float(g.pos[1]) < -0.3
+    y = np.array(ys).reshape(-1, 3)  # (steps, 3): action y, goal y, goal z
+    bands = {}
+    for name, lo, hi in BANDS:
+        m = (y[:, 2] >= lo) & (y[:, 2] < hi)
+        a, g = y[m, 0], y[m, 1]
+        corr = float(np.corrcoef(a, g)[0, 1]) if m.sum() > 2 and a.std() > 0 and g.std() > 0 else float("nan")
+        bands[name] = dict(n=int(m.sum()), corr=round(corr, 3), dy=round(float((a - g).mean()), 3) if m.any() else float("nan"))
+    return dict(bands=bands, fallen=fallen, fallen_behind=int(behind))
+
+
+def depth_line(d: dict) -> str:
+    return ("depth: corr(action y, goal y) " + "  ".join(f"{k} {v['corr']:.2f} (n {v['n']}, mean y - goal y {v['dy']:+.2f})"
+                                                      for k, v in d["bands"].items())
+            + f"  |  fallen blocks {d['fallen']}, released more than 0.3 behind their goal {d['fallen_behind']}")
 
 
 def load_records(folder) -> list[dict]:
@@ -121,6 +211,7 @@ def line(s: dict) -> str:
     n = max(s["failed"], 1)
     return (f"closed-loop builds {s['builds']}  failed {s['failed']}  ended by an out-of-order step {fe['order']}  first error: "
             + "  ".join(f"{k} {fe[k]} ({100 * fe[k] / n:.0f}%)" for k in LABELS)
+            + f"  |  fell on supports that were off (at its goal pose it falls too) {s.get('fell_support_off', 0)}/{fe['fell']}"
             + f"  |  builds with an out-of-order step {s['builds_with_order_error']}/{s['builds']}"
             + f"  |  failed builds holding a block of the wrong shape {s['failed_with_wrong_shape']}/{s['failed']}")
 
@@ -145,9 +236,13 @@ def teacher_forced_line(path) -> str:
 
 
 def report(folders, diagnose_paths=(), threshold: float = 0.2) -> list[str]:
-    """One closed-loop line per plan.py run folder (with its search and order), then the teacher-forced lines."""
-    out = [f"closed-loop --search {flag_of(f)} --order {flag_of(f, 'order', 'greedy')} ({f}): "
-           + line(shares(load_records(f), threshold)) for f in folders]
+    """Two closed-loop lines per plan.py run folder (its first errors, with its search and order; its
+    depth line), then the teacher-forced lines."""
+    out = []
+    for f in folders:
+        recs = load_records(f)
+        out += [f"closed-loop --search {flag_of(f)} --order {flag_of(f, 'order', 'greedy')} ({f}): "
+                + line(shares(recs, threshold)), f"closed-loop ({f}) " + depth_line(depth(recs))]
     return out + [teacher_forced_line(p) for p in diagnose_paths]
 
 

@@ -85,13 +85,16 @@ def test_diagnose_with_the_shipped_model_blames_neither_perception_nor_physics(t
     """With the shipped weights, the true action of every step of bridge/0 is nearest its own goal
     object, without f_physics and with it (README, section 3)."""
     cfg = diagnose.DiagnoseConfig(goals=str(GOALS / "bridge"), limit=1, iters=1, samples=8, threads=1,
-                                  out=str(tmp_path / "diag"), scan_x=True, scan_z=True)
+                                  out=str(tmp_path / "diag"), scan_x=True, scan_z=True, scan_y=True)
     blame = diagnose.diagnose(cfg)
     saved = json.loads((tmp_path / "diag/diagnose.json").read_text())
     steps = saved["steps"]
     # the x-scan: offset 0 is the true action, which rebuilds the goal, so every tolerance holds 0
     assert all(s["scan"]["tol_lo"] is not None and s["scan"]["tol_lo"] <= 0 <= s["scan"]["tol_hi"] for s in steps), steps
     assert saved["scan_x"]["bridge"]["steps"] == 5 and saved["scan_z"]["bridge"]["steps"] == 5
+    assert saved["scan_y"]["bridge"]["steps"] == 5 and [s["scan_y"]["goal_z"] > 1.2 for s in steps] == [False] * 4 + [True]
+    y = steps[-1]["scan_y"]  # the top block's depth scan: MuJoCo's band holds the true depth
+    assert y["tol_lo"] <= 0 <= y["tol_hi"] and y["within_nophysics"] == (y["tol_lo"] <= y["model_offset_nophysics"] <= y["tol_hi"]), y
     assert all(s["scan_z"]["tol_lo"] is not None and s["scan_z"]["tol_lo"] <= 0 <= s["scan_z"]["tol_hi"] for s in steps)
     chosen = [s["scan"] for s in steps if s["scan"]["chosen_offset"] is not None]  # where the search chose that block
     assert all(c["chosen_within"] == (c["tol_lo"] <= c["chosen_offset"] <= c["tol_hi"]) for c in chosen), chosen
@@ -216,9 +219,27 @@ def test_closed_loop_report_names_each_search_beside_the_teacher_forced_shares(t
     assert lines[0].startswith("closed-loop --search per-goal --order bottom-up (") and "order 2 (100%)" in lines[0], lines
     assert "failed 2  ended by an out-of-order step 2  first error" in lines[0], lines
     assert lines[0].endswith("failed builds holding a block of the wrong shape 1/2"), lines
-    assert lines[1].startswith("teacher-forced --search cem (") and "4 steps): perception 25%" in lines[1], lines
+    assert lines[1].startswith("closed-loop (") and "depth: corr(action y, goal y) floor nan (n 0" in lines[1], lines
+    assert lines[2].startswith("teacher-forced --search cem (") and "4 steps): perception 25%" in lines[2], lines
     with pytest.raises(util.UserError, match="no .*diagnose.json: run `python -m experiments.diagnose"):
         closed_loop.main([str(tmp_path / "run"), "--diagnose", str(tmp_path / "none/diagnose.json")])
+
+
+def test_closed_loop_tells_a_block_that_fell_from_one_released_in_the_wrong_place():
+    from experiments import closed_loop
+    goal = [data.Block("cube", [0, -0.25, -0.1]), data.Block("cube", [0, -0.25, 0.7])]
+    act = lambda x, y, z, g: dict(x=x, y=y, z=z, goal_object=g)
+    toppled = dict(success=False, goal=[b.to_json() for b in goal],  # released 0.45 behind its support: it fell back
+                   built=[goal[0].to_json(), data.Block("cube", [0, -1.6, -0.1]).to_json()],
+                   actions=[act(0, -0.25, -0.1, 0), act(0, -0.7, 0.7, 1)])
+    wrong = dict(toppled, built=[goal[0].to_json(), data.Block("cube", [1.2, -0.25, -0.1]).to_json()],
+                 actions=[act(0, -0.25, -0.1, 0), act(1.2, -0.25, -0.1, 1)])  # it rests where it was put: beside
+    assert closed_loop.classify_build(toppled) == dict(label="fell", step=1)
+    assert closed_loop.classify_build(wrong) == dict(label="missed", step=1)
+    assert closed_loop.shares([toppled])["fell_support_off"] == 0  # at its goal pose on the true base it stands: its release was wrong
+    d = closed_loop.depth([toppled, wrong])
+    assert (d["fallen"], d["fallen_behind"]) == (1, 1) and d["bands"]["middle"]["n"] == 2, d  # one step of each build
+    assert "fallen blocks 1, released more than 0.3 behind their goal 1" in closed_loop.depth_line(d)
 
 
 def test_every_config_prints_its_help(capsys):
@@ -256,6 +277,9 @@ def test_validate_table1_and_sawyer_refuse_an_unknown_order_in_one_line():
         rc, log = run(script, *(["results/o2p2_medium.pt"] if script.endswith("validate") else []), "--order", "sideways")
         assert rc == 2 and "unknown --order 'sideways': use one of greedy, bottom-up, model" in log, (script, log)
         assert "Traceback" not in log, log
+    for script in ("plan", "experiments.validate", "experiments.table1", "experiments.sawyer_eval"):  # a weight that rewards movement
+        rc, log = run(script, *(["results/o2p2_medium.pt"] if script.endswith("validate") else []), "--order", "model", "--order-weight", "-1")
+        assert rc == 2 and "--order-weight must be 0 or more" in log and "Traceback" not in log, (script, log)
 
 
 def test_validate_refuses_a_file_that_is_not_a_checkpoint_by_name():
