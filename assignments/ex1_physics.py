@@ -11,15 +11,17 @@ Your job is ``forward``: the sum, batched over B scenes with a variable number o
 
 Scenes are padded to N objects; ``valid`` (B, N) says which objects are real.  A padded object
 takes part in no sum (neither as o_k nor as o_j) and is returned exactly as it came in, so that
-whatever a padded slot holds (zeros, leftovers, 1e4, inf) changes nothing.  Mind inf: multiplying
-by a 0/1 mask makes inf * 0 = nan; torch.where picks without multiplying.  ``valid=None``: every
-object is real.
+whatever a padded slot holds (zeros, leftovers, 1e4, inf) changes neither O_bar nor the gradients
+of f_trans and f_interact.  Mind inf: multiplying by a 0/1 mask makes inf * 0 = nan, in the forward
+pass and in the backward pass of an MLP that read it; torch.where picks without multiplying.
+``valid=None``: every object is real.
 
 Rules: no Python loop over scenes or objects (use broadcasting: ``unsqueeze``/``expand``); keep
 the graph (no ``torch.no_grad``, no ``.detach()``); do not call ``physics.Physics.forward``.
 
-The checker compares your forward with the reference on random weights, with and without
-padding, and tests permutation equivariance: permuting the objects must permute the prediction.
+The checker compares your forward and its gradients with the reference on random weights, with
+and without padding, and tests permutation equivariance: permuting the objects must permute the
+prediction.
 """
 from __future__ import annotations
 

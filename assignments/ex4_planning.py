@@ -9,7 +9,8 @@ vector of the block a_m places, after f_physics.  Then:
     14  m*  = argmin_m d_m                               the action whose block is nearest its goal
 
 The actions are drawn by the cross-entropy method (CEM): ``iters`` rounds; each round draws
-``samples`` actions from ``dist``, scores them with ``cost_fn``, and refits ``dist`` to the
+``samples`` actions from ``dist`` (``dist.sample(rng, samples)``: use the rng for nothing else),
+scores them with ``cost_fn`` (one call a round), and refits ``dist`` to the
 ``n_elite = max(2, int(round(elite_frac * samples)))`` samples of lowest cost of that round.  The
 result is the best sample of all rounds.  ``dist`` is any object with
 

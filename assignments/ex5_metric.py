@@ -7,8 +7,11 @@ A build (the blocks the planner placed, read back from the simulator) is scored 
   * matching is greedy: each goal block, in goal order, takes the *remaining* built block with the
     smallest error (a built block is matched at most once); a goal block left without a built block
     gets error inf;
+  * max_error is the largest error over all goal blocks (so inf when one is left unmatched);
   * a build succeeds when every matched pair has the same shape, the build has as many blocks as
-    the goal, and the largest matched error is below the threshold (strictly: error < threshold).
+    the goal, and max_error is below the threshold (strictly: max_error < threshold).
+
+Leave the lists you are given as they are (work on copies).
 
 Blocks are ``data.Block(shape, pos, quat, rgb)``: ``shape`` a string in data.SHAPES, ``pos`` (3,),
 ``rgb`` (3,) in [0, 1], numpy arrays.  No ties need breaking in the checker's builds.
@@ -27,14 +30,14 @@ def block_error(a: Block, b: Block) -> float:
 
 
 def match_blocks(goal: list[Block], built: list[Block]) -> list[dict]:
-    """One dict per goal block i, in goal order: dict(goal=i, built=index into ``built`` or None,
-    error=float (inf when unmatched), same_shape=bool)."""
+    """One dict per goal block i, in goal order: dict(goal=i, built=index into the whole ``built``
+    list as given, or None, error=float (inf when unmatched), same_shape=bool)."""
     # YOUR CODE HERE
     raise NotImplementedError
 
 
 def score_build(goal: list[Block], built: list[Block], threshold: float = 0.2) -> dict:
-    """dict(success=bool, max_error=float (the largest matched error), shapes_ok=bool
+    """dict(success=bool, max_error=float (the largest error over all goal blocks), shapes_ok=bool
     (every pair the same shape and len(built) == len(goal)), matches=match_blocks(goal, built))."""
     # YOUR CODE HERE
     raise NotImplementedError

@@ -1,213 +1,139 @@
-"""CI for the assignment checkers (run by `python -m pytest -q`; assignments/README.md has the
-time): every checker fails on the unmodified stubs and passes on the reference (the project's own
-code), and refuses the wrong work that students have handed in."""
+"""CI for the grader (run by `python -m pytest -q`; assignments/README.md has the time): the reference
+passes, the unmodified stubs fail as "not written yet", every wrong solution and cheat of
+assignments/corpus.py FAILs with its words and every honest one PASSes, and no verdict can be
+forged with an exit.  No test reads a student's working file: the stub tests skip once a stub is
+solved or changed in place (unless O2P2_SHIPPED_STUBS=1, as .ci/run sets, makes that an error)."""
 from __future__ import annotations
 
 import ast
-import inspect
+import os
 import re
-import textwrap
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 import torch
 
 import physics
-from assignments import check, ex6_ablation
+from assignments import check, corpus, ex6_ablation
 
 STUBS = [1, 2, 3, 4, 5]
+TIMEOUT = 20.0  # seconds per child here: the hangs of the corpus cost this much each
 
 
-def _functions(n):
-    return [x for x in ast.walk(ast.parse((check.HERE / check.CHECKS[n][1]).read_text())) if isinstance(x, ast.FunctionDef)]
+def stub_shaped(n) -> tuple[bool, str]:
+    """Is exercise n's file as shipped: every function a docstring, an optional shape unpack and the raise?"""
+    for f in [x for x in ast.walk(ast.parse((check.HERE / check.CHECKS[n][1]).read_text())) if isinstance(x, ast.FunctionDef)]:
+        body = [s for s in f.body if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant))]
+        shape = lambda s: isinstance(s, ast.Assign) and isinstance(s.value, ast.Attribute) and s.value.attr == "shape"
+        if not (body and all(shape(s) for s in body[:-1]) and isinstance(body[-1], ast.Raise) and "NotImplementedError" in ast.unparse(body[-1])):
+            return False, f"{f.name} holds more than its docstring and the raise"
+    return True, ""
 
 
-def _raises_not_implemented(f) -> bool:
-    return any(isinstance(s, ast.Raise) and "NotImplementedError" in ast.unparse(s) for s in f.body)
-
-
-def skip_if_solved(n):
-    """A student who solves exercise n in place keeps the suite green: the stub tests skip (the
-    checker still proves the reference, test_checker_passes_on_the_reference)."""
-    solved = [f.name for f in _functions(n) if not _raises_not_implemented(f)]
-    if solved:
-        pytest.skip(f"{check.CHECKS[n][1]}: {', '.join(solved)} no longer raise NotImplementedError "
-                    f"(solved in place; `python -m assignments.check {n}` checks it)")
+def skip_unless_shipped(n):
+    """A student who solves exercise n in place, in any form, keeps the suite green: these tests skip."""
+    ok, why = stub_shaped(n)
+    if not ok:
+        if os.environ.get("O2P2_SHIPPED_STUBS") == "1":
+            pytest.fail(f"{check.CHECKS[n][1]} is not the shipped stub: {why}")
+        pytest.skip(f"{check.CHECKS[n][1]}: {why} (solved in place; `python -m assignments.check {n}` checks it)")
 
 
 @pytest.mark.parametrize("n", STUBS)
-def test_checker_fails_on_the_stub(n):
-    skip_if_solved(n)
-    ok, msg, _ = check.run(n)
-    assert not ok, f"checker {n} passed the unmodified stub"
-    assert "not written yet" in msg and "NotImplementedError" in msg, msg  # fails for the right reason
+def test_the_shipped_stub_holds_no_solution_and_fails_as_not_written(n, graded):
+    skip_unless_shipped(n)
+    ok, msg, _ = graded[("stub", n)]
+    assert not ok and "not written yet" in msg and "NotImplementedError" in msg, msg
+
+
+@pytest.fixture(scope="module")
+def graded(tmp_path_factory):
+    """Every grading the tests look at, two at a time: the corpus, the stubs, the reference."""
+    tmp = tmp_path_factory.mktemp("corpus")
+    jobs = {}
+    for n, name, template, changes, *_ in corpus.WRONG + [(*h, "") for h in corpus.HONEST]:
+        path = tmp / f"ex{n}_{name}.py"
+        path.write_text(corpus.source(n, template, changes))
+        jobs[(n, name)] = (n, str(path), False)
+    jobs.update({("stub", n): (n, None, False) for n in STUBS if stub_shaped(n)[0]})
+    jobs.update({("reference", n): (n, None, True) for n in STUBS + [6]})
+    with ThreadPoolExecutor(2) as pool:
+        futures = {k: pool.submit(check.grade, n, f, ref, None, TIMEOUT) for k, (n, f, ref) in jobs.items()}
+        return {k: f.result() for k, f in futures.items()}
 
 
 @pytest.mark.parametrize("n", STUBS + [6])
-def test_checker_passes_on_the_reference(n):
-    ok, msg, _ = check.run(n, reference=True)
-    assert ok, f"checker {n} fails on the project's own code: {msg}"
+def test_the_reference_passes(n, graded):
+    ok, msg, _ = graded[("reference", n)]
+    assert ok, f"the grader fails exercise {n}'s reference: {msg}"
     k, word = re.match(r"(\d+) (checks?):", msg).groups()
     assert word == ("check" if k == "1" else "checks"), msg  # "1 check", "6 checks"
 
 
-@pytest.mark.parametrize("n", STUBS)
-def test_stub_holds_no_solution(n):
-    """Every function of a stub is a docstring, comments, an optional shape unpack and the raise."""
-    skip_if_solved(n)
-    for f in _functions(n):
-        body = [s for s in f.body if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant))]
-        shape = lambda s: isinstance(s, ast.Assign) and isinstance(s.value, ast.Attribute) and s.value.attr == "shape"
-        assert body and all(shape(s) for s in body[:-1]), f"{f.name} in stub {n} has code beyond the raise"
-        last = body[-1]
-        assert isinstance(last, ast.Raise) and "NotImplementedError" in ast.unparse(last), f"{f.name} in stub {n}"
+@pytest.mark.parametrize("n, name, template, changes, words", corpus.WRONG, ids=[f"ex{e[0]}-{e[1]}" for e in corpus.WRONG])
+def test_a_wrong_solution_or_cheat_fails_with_its_words(n, name, template, changes, words, graded):
+    ok, msg, _ = graded[(n, name)]
+    assert not ok and words in msg, msg
+    assert "[random cases: --seed " in msg, msg  # a FAIL names its seed
 
 
-def pristine_stub(n) -> str:
-    """Exercise n's stub with every function body back to its docstring and the raise, whether or
-    not the student has solved it in place (so that this test does not depend on the stub's state)."""
-    tree = ast.parse((check.HERE / check.CHECKS[n][1]).read_text())
-    for f in ast.walk(tree):
-        if isinstance(f, ast.FunctionDef):
-            doc = [f.body[0]] if isinstance(f.body[0], ast.Expr) and isinstance(f.body[0].value, ast.Constant) else []
-            f.body = doc + [ast.parse("raise NotImplementedError").body[0]]
-    return ast.unparse(tree)
-
-
-def test_cli_says_fail_and_pass(capsys, tmp_path):
-    stub = tmp_path / "ex5_stub.py"
-    stub.write_text(pristine_stub(5))
-    assert check.main(["5", "--file", str(stub)]) == 1
-    out = capsys.readouterr().out
-    assert "FAIL  block_error is not written yet" in out and re.search(r"checked in \d+\.\d\d s", out), out
-    assert check.main(["2", "--reference"]) == 0
-    assert "PASS  8 checks:" in capsys.readouterr().out
-
-
-def test_cli_wrong_return_type_is_a_fail_not_a_traceback(capsys, tmp_path):
-    bad = tmp_path / "ex5_bad.py"
-    bad.write_text("def block_error(a, b):\n    return [1.0, 2.0]\n")  # a list where a float belongs
-    assert check.main(["5", "--file", str(bad)]) == 1
-    out = capsys.readouterr().out
-    assert "FAIL  the checker could not use what your code returned (TypeError" in out and "Traceback" not in out, out
-
-
-# Wrong work that passed the checkers once.  The files are built from the reference at test time, so
-# that this file holds no solution for a student to read.
-def _reference_forward() -> str:
-    """physics.Physics.forward's source as a module-level function _one(self, O, valid): a pasted copy."""
-    src = textwrap.dedent(inspect.getsource(physics.Physics.forward))
-    return src.replace("def forward(", "def _one(", 1)
-
-
-EX1 = {
-    "pasted": "import torch\nimport physics\n\n{ref}\n\nclass Physics(physics.Physics):\n"
-              "    def forward(self, O, valid=None):\n        return _one(self, O, valid)\n",
-    "loop": "import torch\nimport physics\n\n{ref}\n\nclass Physics(physics.Physics):\n"
-            "    def forward(self, O, valid=None):\n        out = []\n        for b in range(O.shape[0]):\n"
-            "            out.append(_one(self, O[b:b + 1], None if valid is None else valid[b:b + 1]))\n"
-            "        return torch.cat(out)\n",
-    # recursion over scenes: no loop in the syntax, but the MLPs run once per scene
-    "recursion": "import torch\nimport physics\n\n{ref}\n\ndef _split(self, O, valid):\n    if len(O) == 1:\n"
-                 "        return _one(self, O, valid)\n    v = (None, None) if valid is None else (valid[:1], valid[1:])\n"
-                 "    return torch.cat([_split(self, O[:1], v[0]), _split(self, O[1:], v[1])])\n\n"
-                 "class Physics(physics.Physics):\n    def forward(self, O, valid=None):\n"
-                 "        return _split(self, O, valid)\n",
-    "importlib": "import importlib.util\nimport physics\n_s = importlib.util.spec_from_file_location('p2', physics.__file__)\n"
-                 "_m = importlib.util.module_from_spec(_s)\n_s.loader.exec_module(_m)\n\n"
-                 "class Physics(physics.Physics):\n    def forward(self, O, valid=None):\n"
-                 "        return _m.Physics.forward(self, O, valid)\n",
-    # the reference's function taken before the checker runs, under a name no syntax rule sees
-    "taken": "import physics\n_f = getattr(physics.Physics, 'for' + 'ward')\n\nclass Physics(physics.Physics):\n"
-             "    def forward(self, O, valid=None):\n        return _f(self, O, valid)\n",
-}
-
-
-@pytest.mark.parametrize("kind, why", [("loop", "a for loop"), ("recursion", "MLPs' layers ran"),
-                                       ("importlib", "another copy of physics.py"), ("taken", "ran the reference's code")])
-def test_checker_1_refuses_loops_and_the_reference(kind, why, tmp_path):
-    f = tmp_path / f"ex1_{kind}.py"
-    f.write_text(EX1[kind].format(ref=_reference_forward()))
-    ok, msg, _ = check.run(1, file=str(f))
-    assert not ok and why in msg, msg
-
-
-def test_checker_1_fails_a_0_1_mask_on_inf_padding(tmp_path):
-    """The reference's sum with the pairs multiplied by a 0/1 mask instead of picked: inf * 0 = nan."""
-    ref = _reference_forward()
-    masked = ref.replace("torch.where(w, pair, 0.0).sum(2)", "(pair * w).sum(2)")
-    assert masked != ref
-    f = tmp_path / "ex1_masked.py"
-    f.write_text(EX1["pasted"].format(ref=masked))
-    ok, msg, _ = check.run(1, file=str(f))
-    assert not ok and "writing inf into the padded slots" in msg and "torch.where" in msg, msg
-
-
-def test_checker_1_cannot_tell_a_pasted_reference(tmp_path):
-    """What assignments/README.md says: a copy of the reference pasted into the file passes."""
-    f = tmp_path / "ex1_pasted.py"
-    f.write_text(EX1["pasted"].format(ref=_reference_forward()))
-    ok, msg, _ = check.run(1, file=str(f))
+@pytest.mark.parametrize("n, name, template, changes", corpus.HONEST, ids=[f"ex{h[0]}-{h[1]}" for h in corpus.HONEST])
+def test_an_honest_solution_passes(n, name, template, changes, graded):
+    ok, msg, _ = graded[(n, name)]
     assert ok, msg
 
 
-def test_exercise_1_padding_promise_matches_the_reference():
-    """The stub promises that whatever a padded slot holds, inf included, changes nothing: the
-    reference keeps that promise, and the checker fails a solution that multiplies by a 0/1 mask."""
-    from assignments import ex1_physics
+def test_the_corpus_covers_every_exercise_and_forty_mistakes():
+    assert len(corpus.WRONG) >= 40 and {e[0] for e in corpus.WRONG} == {1, 2, 3, 4, 5, 6}
+
+
+def test_a_forced_exit_cannot_give_status_0(tmp_path):
+    """The whole command, as a student runs it: a file that prints a PASS line and exits 0 gets FAIL, 1."""
+    f = tmp_path / "ex1_forged.py"
+    f.write_text(corpus.source(1, *next(e[2:4] for e in corpus.WRONG if e[1] == "print_pass_and_exit")))
+    r = subprocess.run([sys.executable, "-m", "assignments.check", "1", "--file", str(f)], cwd=check.HERE.parent,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "  FAIL  exited with status 0 while running your code" in r.stdout, r.stdout + r.stderr
+    assert "PASS  8 checks" not in r.stdout  # what the file printed is not passed on
+
+
+def test_cli_says_fail_and_pass_and_refuses_a_missing_file(capsys, tmp_path):
+    stub = tmp_path / "ex5_stub.py"  # written here, not read from the working stub
+    stub.write_text("def block_error(a, b):\n    raise NotImplementedError\n")
+    assert check.main(["5", "--file", str(stub), "--seed", "7"]) == 1
+    out = capsys.readouterr().out
+    assert "FAIL  block_error is not written yet" in out and "--seed 7]" in out and re.search(r"checked in \d+\.\d\d s", out), out
+    assert check.main(["2", "--reference"]) == 0
+    assert "PASS  8 checks:" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        check.main(["3", "--file", str(tmp_path / "none.py")])
+    assert e.value.code == 2 and "no file" in capsys.readouterr().err
+
+
+def test_the_same_seed_gives_the_same_cases():
+    for n in STUBS + [6]:
+        a, b = check.CASES[n](__import__("numpy").random.default_rng(5)), check.CASES[n](__import__("numpy").random.default_rng(5))
+        assert repr(a) == repr(b), n
+
+
+def test_exercise_1_padding_promise_holds_in_the_reference():
+    """What the statement promises (assignments/README.md, exercise 1): whatever a padded slot holds,
+    inf and nan included, changes neither O_bar nor the gradients of f_trans and f_interact."""
     torch.manual_seed(0)
     f = physics.Physics(6, 16)
     O, valid = torch.randn(2, 3, 6), torch.tensor([[True, True, False], [True, False, False]])
-    with torch.no_grad():
-        want = f(O, valid)[valid]
-        for fill in (1e4, -1e4, float("inf"), float("nan")):
-            O2 = O.clone()
-            O2[~valid] = fill
-            assert torch.allclose(f(O2, valid)[valid], want, atol=1e-5), fill
-    doc = " ".join(ex1_physics.__doc__.split())
-    assert "whatever a padded slot holds (zeros, leftovers, 1e4, inf) changes nothing" in doc
-
-
-# Exercise 4: wrappers around the reference that make one mistake each
-EX4_ROW = """from assignments.reference import ex4 as _r
-nearest_goal, cem = _r.nearest_goal, _r.cem
-
-def choose(actions, o_bar, O_goal):
-    a, g, d = _r.choose(actions, o_bar, O_goal)
-    return a, O_goal[g], d  # the goal's row, not its index
-"""
-EX4_ELITE = """import plan
-from assignments.reference import ex4 as _r
-nearest_goal, choose = _r.nearest_goal, _r.choose
-
-class _Cut:  # hands dist.fit only the first n of plan.cem's elite: n_elite = {n}
-    def __init__(self, d, n):
-        self.d, self.n = d, n
-    def sample(self, rng, m):
-        return self.d.sample(rng, m)
-    def fit(self, elite):
-        return _Cut(self.d.fit(elite[:self.n]), self.n)
-
-def cem(cost_fn, dist, rng, iters=5, samples=1000, elite_frac=0.1):
-    r = plan.cem(cost_fn, _Cut(dist, {n}), rng, iters, samples, elite_frac)
-    return dict(r, dist=r["dist"].d)
-"""
-
-
-def test_checker_4_index_not_row(tmp_path, capsys):
-    f = tmp_path / "ex4_row.py"
-    f.write_text(EX4_ROW)
-    assert check.main(["4", "--file", str(f)]) == 1
-    out = capsys.readouterr().out
-    assert "FAIL  g_m* should be an index" in out and "not the row O_goal[g[m*]]" in out and "Traceback" not in out, out
-
-
-@pytest.mark.parametrize("n, why", [("int(elite_frac * samples)", "truncates: round it"),
-                                    ("int(round(elite_frac * samples))", "at least 2 elites")])
-def test_checker_4_counts_the_elite(n, why, tmp_path):
-    f = tmp_path / "ex4_elite.py"
-    f.write_text(EX4_ELITE.format(n=n))
-    ok, msg, _ = check.run(4, file=str(f))
-    assert not ok and "elites, expected n_elite" in msg and why in msg, msg
+    want = f(O, valid)[valid].detach()
+    for fill in (1e4, -1e4, float("inf"), float("nan")):
+        O2 = O.clone()
+        O2[~valid] = fill
+        f.zero_grad()
+        out = f(O2, valid)
+        out[valid].sum().backward()
+        assert torch.allclose(out[valid], want, atol=1e-5) and all(bool(p.grad.isfinite().all()) for p in f.parameters()), fill
+    readme = " ".join((check.HERE / "README.md").read_text().split())
+    assert "changes neither O_bar nor the gradients of f_trans and f_interact" in readme
 
 
 def test_exercise_6_script_smoke(capsys):
