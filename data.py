@@ -37,9 +37,8 @@ Sampling one pair (``sample_pair``)
 - the held block: half the time above a random resting block, otherwise x ~ U[-1.75, 1.75],
   y ~ U[-0.5, 0], z ~ U[0, 3]; resampled until it overlaps nothing.  I0 is rendered now.
   Beyond the paper, ``--off-support F`` first puts a share F of held blocks above a resting block
-  but 0.3-1.0 off its centre, so that more of them tip or slide off; ``--behind-support F`` makes a
-  share F of scenes a stack of 1-3 with the held block just above its top, up to 0.7 off it in
-  depth, where a tall goal's upper blocks are placed and topple backward.
+  but 0.3-1.0 off its centre, so that more of them tip or slide off; ``--beside F`` draws a share F
+  of held blocks beside a resting block, overlapping it, and releases them where a hand can.
 - release and settle (cap 1000 steps = 2 s, the original's fixed horizon); I1 is rendered.
 
 Steady state (``World.settle``): every active block's linear and angular speed (|qvel| of its free
@@ -325,9 +324,15 @@ class World:
                 break
         return t
 
-    def overlaps(self, i: int, margin: float = 0.0) -> bool:
-        """Does active block ``i`` penetrate anything (floor, walls, another block)?"""
-        mujoco.mj_forward(self.model, self.data)
+    def overlaps(self, i: int, margin: float = 0.0, forward: bool = True) -> bool:
+        """Does active block ``i`` penetrate anything (floor, walls, another block)?  ``forward=False``
+        runs only MuJoCo's kinematics and collision, the same contacts at a tenth of the cost, for
+        callers that do not render or step next (plan.hand_lift)."""
+        if forward:
+            mujoco.mj_forward(self.model, self.data)
+        else:
+            mujoco.mj_kinematics(self.model, self.data)
+            mujoco.mj_collision(self.model, self.data)
         geom = self.model.body_geomadr[self.active[i]]
         for c in self.data.contact[:self.data.ncon]:
             if geom in (c.geom1, c.geom2) and c.dist < -margin:
@@ -477,7 +482,7 @@ def random_yaw(shape: str, rng: np.random.Generator) -> np.ndarray:
 
 
 def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4, off_support: float = 0.0,
-                behind_support: float = 0.0) -> dict:
+                beside: float = 0.0) -> dict:
     """Sample one (I0, I1) pair; ``world`` needs capacity for K blocks of every shape.
     Returns unpadded arrays (N = number of blocks, held block first) and a few counters.
 
@@ -487,41 +492,42 @@ def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4, of
     places blocks like that (an upper block before one of its two supports); the original rule
     drops either straight above a block's centre or at random, where few land on an edge.
 
-    ``behind_support`` (not in the paper; 0 keeps the original sampling, draw for draw): the share of
-    pairs whose first 1-3 resting blocks start as one column (cubes and rectangles, one yaw), which
-    settles into a stack, and whose held block is released just above the stack's top, shifted in
-    depth by dy ~ U[-0.7, 0.7] and in x by U[-0.15, 0.15].  Past about 0.4 of a cube's 0.8 it
-    topples off the front or the back; nearer the centre it stays.  Tall goals put their upper
-    blocks exactly there, and the original sampling never shifts a drop above a support in depth."""
-    stack = behind_support > 0 and rng.random() < behind_support
+    ``beside`` (not in the paper; 0 keeps the original sampling, draw for draw): the share of pairs
+    whose I0 shows the held block beside a resting block at its height, overlapping it by 0-0.3
+    across (in x or in depth).  That is how line 6 draws a sampled block next to a placed one that
+    sits a little off its goal.  I1 is what a hand's release gives: the block raised by 0.05 until
+    it overlaps nothing (as ``World.drop`` raises it), then let go onto the neighbour's edge."""
+    side_by_side = beside > 0 and rng.random() < beside
     n_rest = int(rng.integers(1, max_resting + 1))
     shapes = [SHAPES[i] for i in rng.integers(0, 3, n_rest + 1)]  # shapes[0] is the held block
     rest = [Block(s, [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0), float(z)], random_yaw(s, rng), random_rgb(rng))
             for z, s in enumerate(shapes[1:])]
-    n_stack = min(n_rest, int(rng.integers(1, 4))) if stack else 0
-    for z in range(n_stack):  # a column over rest[0]: it settles into a stack of n_stack (not in the paper)
-        s = SHAPES[int(rng.integers(0, 2))]  # cube or rectangle: a pyramid supports nothing
-        xy = rest[0].pos[:2] + rng.uniform(-0.03, 0.03, 2)
-        rest[z] = Block(s, [xy[0], xy[1], float(z)], rest[0].quat if s != "horizontal_rectangle" else yaw_quat(0.0),
-                        rest[z].rgb)
     held = Block(shapes[0], [0, PARK_Y, 20.0], random_yaw(shapes[0], rng), random_rgb(rng))
     world.reset([held] + rest)
     world.hold(0)  # the held block waits out of view while the platform settles
     steps_rest = world.settle(max_steps=2000)
     settled = world.blocks()
-    if n_stack:  # just above the stack's top, shifted in depth (not in the paper)
-        top = max(settled[1: 1 + n_stack], key=lambda b: b.pos[2])
-        z0 = top.pos[2] + HALF[top.shape][2] + HALF[held.shape][2] + rng.uniform(0.0, 0.15)
-        held.pos = np.array([top.pos[0] + rng.uniform(-0.15, 0.15), top.pos[1] + rng.uniform(-0.7, 0.7), z0])
+    if side_by_side:  # beside a resting block, overlapping it, as line 6 may draw it (not in the paper)
+        b, axis = settled[1 + int(rng.integers(n_rest))], int(rng.integers(2))
+        pos = b.pos.copy()
+        pos[axis] += rng.choice([-1.0, 1.0]) * (HALF[b.shape][axis] + HALF[held.shape][axis] - rng.uniform(0.0, 0.3))
+        pos[1 - axis] += rng.uniform(-0.2, 0.2)
+        pos[2] += rng.uniform(-0.1, 0.1)
+        held.pos = pos
         world.set_block(0, held)
         world.hold(0)
-        while world.overlaps(0, margin=1e-3) and held.pos[2] < z0 + 2:  # raised until it overlaps nothing
+        raise_it = world.overlaps(0, margin=1e-3)  # (its forward pass also puts the held block where I0 draws it)
+        I0, M0, S0 = world.render(), world.masks(), world.blocks()
+        while raise_it and held.pos[2] < 8:  # the hand: raised until it overlaps nothing
             held.pos[2] += 0.05
             world.set_block(0, held)
             world.hold(0)
+            raise_it = world.overlaps(0, margin=1e-3)
+        world.release(0)
+        steps_drop = world.settle(max_steps=1000)
+        I1, M1, S1 = world.render(), world.masks(), world.blocks()
+        return dict(I0=I0, I1=I1, M0=M0, M1=M1, S0=S0, S1=S1, steps=steps_rest + steps_drop, tries=1)
     for tries in range(1, 101):
-        if n_stack and not world.overlaps(0):
-            break
         if off_support > 0 and rng.random() < off_support:  # above a block, off its centre (not in the paper)
             b = settled[1 + int(rng.integers(n_rest))]
             dx = rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 1.0)
@@ -589,13 +595,13 @@ class DataConfig:
     "render shadow maps (the goal images have them; far slower per frame: results/NOTES.md gives the cost)"
     off_support: float = 0.0
     "share of held blocks placed above a resting block but off its centre, to tip or slide off (not in the paper; 0 = the original sampling)"
-    behind_support: float = 0.0
-    "share of pairs with a stack of 1-3 and the held block just above its top, off it front to back by up to 0.7 (not in the paper; 0 = the original sampling)"
+    beside: float = 0.0
+    "share of pairs whose held block is drawn beside a resting block, overlapping it by up to 0.3, and released where a hand can (not in the paper; 0 = the original sampling)"
 
 
 DATA_PRESETS = {"tiny": dict(n=1024, out="data/tiny", shard=256), "paper": dict(n=60000, out="data/train")}
-_STORED = ("n", "seed", "shard", "shadows", "off_support", "behind_support")  # config fields written to config.json
-_DEFINING = ("n", "seed", "shadows", "off_support", "behind_support")  # those that define the data (the shard size is only its layout)
+_STORED = ("n", "seed", "shard", "shadows", "off_support", "beside")  # config fields written to config.json
+_DEFINING = ("n", "seed", "shadows", "off_support", "beside")  # those that define the data (the shard size is only its layout)
 
 
 def pad_pair(p: dict, K: int = K) -> dict:
@@ -644,8 +650,7 @@ def _gen_shard(args) -> tuple[int, float, int]:
     lo, hi = idx * cfg.shard, min((idx + 1) * cfg.shard, cfg.n)
     pairs, steps = [], 0
     for i in range(lo, hi):
-        p = sample_pair(world, np.random.default_rng([cfg.seed, i]), off_support=cfg.off_support,
-                        behind_support=cfg.behind_support)
+        p = sample_pair(world, np.random.default_rng([cfg.seed, i]), off_support=cfg.off_support, beside=cfg.beside)
         steps += p["steps"]
         pairs.append(pad_pair(p))
     write_shard(path, pairs)
@@ -670,11 +675,11 @@ def generate(cfg: DataConfig) -> None:
         raise UserError("--shard and --workers must be positive")
     if not 0.0 <= cfg.off_support <= 1.0:
         raise UserError(f"--off-support is a share of the pairs, in [0, 1]; got {cfg.off_support}")
-    if not 0.0 <= cfg.behind_support <= 1.0:
-        raise UserError(f"--behind-support is a share of the pairs, in [0, 1]; got {cfg.behind_support}")
+    if not 0.0 <= cfg.beside <= 1.0:
+        raise UserError(f"--beside is a share of the pairs, in [0, 1]; got {cfg.beside}")
     out = Path(cfg.out)
     if (out / "config.json").exists():  # resume: the data is the stored one, in the stored shard size
-        old = {"off_support": 0.0, "behind_support": 0.0, **json.loads((out / "config.json").read_text())}  # older folders: the original sampling
+        old = {"off_support": 0.0, "beside": 0.0, **json.loads((out / "config.json").read_text())}  # older folders: the original sampling
         if old.get("n") < cfg.n and all(old.get(k) == getattr(cfg, k) for k in _DEFINING if k != "n"):
             # pair i depends on (seed, i) alone, so a dataset grows by adding pairs n_old .. n-1
             last = shard_paths(dataclasses.replace(cfg, n=old["n"], shard=old["shard"]))[-1]
