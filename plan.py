@@ -570,9 +570,13 @@ class Episode:
             self.world.reset(self.placed)
             return to_segments(self.world.render(), self.world.masks())  # (n, 3, 64, 64)
 
+    def lift(self, actions: np.ndarray) -> np.ndarray:
+        """--hand-lift: line 6 at the pose line 15 will release at (``hand_lift``); else the actions as drawn."""
+        return hand_lift(actions, self.placed) if self.cfg.hand_lift and self.placed else actions
+
     def observe(self, actions: np.ndarray) -> torch.Tensor:
         if not self.oracle:
-            return self.renderer(actions)  # (M, 3, 64, 64)
+            return self.renderer(self.lift(actions))  # (M, 3, 64, 64)
         with TIMERS("simulate", len(actions)):
             out, sim = [], oracle_world(self.placed)
             for a in actions:  # MuJoCo: drop a_m onto the placed blocks, let it settle, look
@@ -594,12 +598,41 @@ class Episode:
 
     def run(self, on_step=None, **hooks) -> list[dict]:
         if isinstance(self.renderer, SegmentProcess) and not self.oracle:  # lines 6 and 8 overlapped, same values
-            hooks.setdefault("embed", lambda a: self.renderer.encode(a, self.percept))
+            hooks.setdefault("embed", lambda a: self.renderer.encode(self.lift(a), self.percept))
         f_render = None if self.oracle else (lambda O: self.learned.model.render(O, None))
         for k, v in order_hooks(self.cfg.order, goal_views(self.goal)[1], f_render, self.cfg.order_weight).items():
             hooks.setdefault(k, v)  # --order (greedy: None, None)
         return algorithm1(self.S_goal(), self.percept, self.physics_new, self.observe, self.segment_placed,
                           self.execute, self.search, on_step, **hooks)
+
+
+def hand_lift(actions: np.ndarray, placed: list[Block]) -> np.ndarray:
+    """Each action's release height raised by 0.05 until its block overlaps no placed block, as
+    ``World.drop`` raises it before it lets go (line 15): a hand cannot put a block inside another.
+    Beyond the paper (--hand-lift): line 6 then shows f_percept the pose the block is released from,
+    not one inside its neighbour, whose outcome the training pairs never show.  actions (M, 8).
+
+    >>> a = np.array([[0, 0.2, 0, -0.1, 0, 1, 0, 0], [0, 2.0, 0, -0.1, 0, 1, 0, 0]])   # into a placed cube, beside it
+    >>> hand_lift(a, [Block("cube", [0, 0, -0.1])])[:, A_Z].round(2).tolist()
+    [0.7, -0.1]
+    """
+    out, world = actions.copy(), oracle_world(placed)
+    reach = {s: float(np.hypot(*HALF[s][:2])) for s in SHAPES}  # the farthest a footprint reaches at any yaw
+    P = np.array([b.pos for b in placed])  # (n, 3)
+    r_P = np.array([reach[b.shape] for b in placed])  # (n,)
+    r_a = np.array([reach[SHAPES[int(k)]] for k in actions[:, A_SHAPE]])  # (M,)
+    d = np.abs(actions[:, None, A_XYZ] - P[None])  # (M, n, 3)
+    near = ((d[..., 0] < r_a[:, None] + r_P) & (d[..., 1] < r_a[:, None] + r_P) & (d[..., 2] < 0.8)).any(1)  # (M,) only these can overlap
+    for shape in np.unique(actions[near, A_SHAPE]).astype(int):
+        world.reset(placed + [action_block(actions[np.flatnonzero(actions[:, A_SHAPE] == shape)[0]])])
+        for m in np.flatnonzero(near & (actions[:, A_SHAPE] == shape)):
+            b = action_block(out[m])
+            world.set_block(len(placed), b)
+            while world.overlaps(len(placed), margin=1e-3, forward=False) and b.pos[2] < 8:
+                b.pos[2] += 0.05
+                world.set_block(len(placed), b)
+            out[m, A_Z] = b.pos[2]
+    return out
 
 
 def oracle_world(placed: list[Block]) -> World:
@@ -728,6 +761,8 @@ class PlanConfig:
     "--order model: weight of the predicted movement of the new block (Sec. 3.4's before/after term)"
     shape_floor: float = 0.02
     "CEM: no shape's probability drops below this"
+    hand_lift: bool = False
+    "line 6 sees each sampled block where a hand can release it: raised by 0.05 until it overlaps no placed block, as line 15 (World.drop) raises it (not in the paper)"
     footprint: bool = True
     "x bounds per shape: a block's footprint stays where a cube's can be in the box (rectangles |x| <= 1.35); at the box edge a rectangle is cut by the image border and its segment passes for a cube's (results/NOTES.md)"
     settle_steps: int = 1000

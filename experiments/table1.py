@@ -55,7 +55,7 @@ class Table1Config(plan.PlanConfig):
 
 
 REUSE_KEYS = ("checkpoint", "search", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples", "footprint",
-              "seed", "threshold", "order", "order_weight")
+              "seed", "threshold", "order", "order_weight", "hand_lift")
 RETIRED = dict(action_range="train", goal_source="files", extra_terms=False, oracle_shadows=False,
                shadows=False)  # fields of summaries written before these variants left plan.py (a728ab4): reused only at these values
 
@@ -93,7 +93,8 @@ def entries(cfg: Table1Config) -> list[tuple[str, str, str]]:
     >>> entries(Table1Config(table_methods="ours:per-goal", order="bottom-up"))
     [('ours', 'per-goal', 'ours-per-goal-bottom-up')]
     """
-    tail = "" if cfg.order == "greedy" else f"-{cfg.order}" + (f"{cfg.order_weight:g}" if cfg.order == "model" else "")
+    tail = ("" if cfg.order == "greedy" else f"-{cfg.order}" + (f"{cfg.order_weight:g}" if cfg.order == "model" else "")) \
+        + ("-lift" if cfg.hand_lift else "")  # --hand-lift too
     out = []
     for tok in (t.strip() for t in cfg.table_methods.split(",") if t.strip()):
         m, _, search = tok.partition(":")
@@ -155,7 +156,7 @@ def table(cfg: Table1Config, path: str = "") -> str:
                            seconds_per_action=sum(r["seconds"] for r in recs) / max(n_act, 1),
                            closed_loop=closed_loop.shares(recs, cfg.threshold), curve=plan.accuracy_curve(recs))
     budget = (f"--search {cfg.search} unless named, --order {cfg.order}, seed {cfg.seed}, CEM {cfg.iters}x{cfg.samples}, oracles {cfg.oracle_iters}x"
-              f"{cfg.oracle_samples}{', --footprint' if cfg.footprint else ''}, "
+              f"{cfg.oracle_samples}{', --footprint' if cfg.footprint else ''}{', --hand-lift' if cfg.hand_lift else ''}, "
               f"{'all' if not cfg.limit else cfg.limit} goals/set from goal {cfg.first}")
     head = ("| | paper | all | " + " | ".join(s.name for s in sets)
             + " | s/action | closed-loop first error of the failed builds |")

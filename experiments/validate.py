@@ -65,6 +65,8 @@ class ValidateConfig:
     "plan.py's --order (line 14): greedy (the paper's), bottom-up or model"
     order_weight: float = plan.W_ORDER
     "plan.py's --order-weight (--order model)"
+    hand_lift: bool = False
+    "plan.py's --hand-lift (line 6 sees each block where the hand releases it)"
 
 
 def validation_goals(cfg: ValidateConfig) -> Path:
@@ -86,19 +88,20 @@ def validate(cfg: ValidateConfig, checkpoint: str, seed: int = 0) -> dict:
     name = f"{c.parent.parent.name}_{c.stem}" if c.parent.name == "snapshots" else c.stem  # RUN_stepN_Mmin
     out = Path(cfg.out) / (name + (f"_{cfg.search}" if cfg.search != "cem" else "")
                            + (f"_{cfg.order}" if cfg.order != "greedy" else "")
-                           + (f"_w{cfg.order_weight:g}" if cfg.order == "model" else "") + (f"_seed{seed}" if seed else ""))
+                           + (f"_w{cfg.order_weight:g}" if cfg.order == "model" else "") + ("_lift" if cfg.hand_lift else "")
+                           + (f"_seed{seed}" if seed else ""))
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
                    threads=cfg.threads, seed=seed, search=cfg.search, order=cfg.order,
-                   order_weight=cfg.order_weight)  # fixed, so candidates compare
+                   order_weight=cfg.order_weight, hand_lift=cfg.hand_lift)  # fixed, so candidates compare
     summary = plan.run(pcfg, quiet=True)
     s = closed_loop.shares(closed_loop.load_records(out))
     res = dict(checkpoint=checkpoint, built=summary["n_success"], n=summary["n"],
                per_set={k: sum(v) for k, v in summary["per_set"].items()},
                order_error_builds=s["builds_with_order_error"], first_error=s["first_error"],
                seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], seed=seed, search=cfg.search,
-               order=cfg.order, order_weight=cfg.order_weight if cfg.order == "model" else None)
-    order = cfg.order + (f" (weight {cfg.order_weight:g})" if cfg.order == "model" else "")
+               order=cfg.order, order_weight=cfg.order_weight if cfg.order == "model" else None, hand_lift=cfg.hand_lift)
+    order = cfg.order + (f" (weight {cfg.order_weight:g})" if cfg.order == "model" else "") + ("  --hand-lift" if cfg.hand_lift else "")
     print(f"validation {checkpoint}  --search {cfg.search}  --order {order}  seed {seed}  built {res['built']}/{res['n']}  "
           + "  ".join(f"{k} {res['per_set'].get(k, 0)}/{cfg.limit}" for k in SETS)
           + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}",
