@@ -1,8 +1,10 @@
 """The child process of the grader (assignments/check.py): the one process in which a student's file runs.
 
-    python -m assignments.check 1      # the parent starts this child, one per exercise
+    python -m assignments.check 1      # the grader starts one child per exercise, through a zygote
 
-In order, ``child`` caps its memory, reads the parent's cases, puts stand-ins in place of what solves
+The zygote (``zygote``, at the end) imports torch and the project once and forks each child, so a
+child starts in a fraction of a second.  In order, ``child`` caps its memory and CPU time, reads
+the parent's cases, puts stand-ins in place of what solves
 the exercise (``STANDINS``) and of assignments.reference, and adds an audit hook that refuses to
 open their source or bytecode, to write inside the project and to start programs (an audit hook
 cannot be removed).  Then it imports the student's file, runs it on the cases (``Answers.call``:
@@ -28,6 +30,7 @@ import torch
 
 HERE = Path(__file__).resolve().parent
 MEMORY = 4 << 30  # bytes of address space the child may map (torch and MuJoCo take about 2 GB)
+CPU_SECONDS = 900  # CPU time the child may use at most, whatever --timeout says (the grader kills it sooner)
 
 
 STANDINS = {  # exercise -> what solves it: replaced in the child before the student's file is imported
@@ -137,6 +140,7 @@ def child(n: int, cases_path: str, answers_path: str, status_path: str, path: st
     status file says how far it got: importing, running, answered."""
     import resource
     resource.setrlimit(resource.RLIMIT_AS, (MEMORY, MEMORY))  # a runaway allocation fails fast, with MemoryError
+    resource.setrlimit(resource.RLIMIT_CPU, (CPU_SECONDS, CPU_SECONDS))  # a backstop, should the grader die while it waits
     torch.set_num_threads(1)
     cases = torch.load(cases_path, weights_only=False)  # the parent's, read before any student code runs
     status, path, ans = open(status_path, "w"), os.path.realpath(path), Answers(os.path.realpath(path))
