@@ -634,6 +634,24 @@ def test_a_bottom_up_build_places_the_lower_block_first():
     assert [s["goal_object"] for s in steps] == [1, 0] and [s["eligible"] for s in steps] == [[1], [0]]
 
 
+def test_hand_lift_shows_line_6_no_block_inside_a_placed_one():
+    """--hand-lift: after the first cube is placed, every sample line 6 draws overlaps nothing
+    (it was raised as World.drop raises it); without the flag some are drawn inside the cube."""
+    goal = {"id": "two", "blocks": [Block("cube", [0.2, -0.25, -0.1], rgb=[0.1, 0.3, 0.9]),
+                                    Block("cube", [0.2, -0.25, 0.7], rgb=[0.9, 0.2, 0.1])], "image": None, "masks": None}
+    inside = {}
+    for lift in (False, True):
+        cfg = plan.PlanConfig(iters=1, samples=200, order="bottom-up", hand_lift=lift)
+        ep = plan.Episode("ours", goal, cfg, np.random.default_rng(0), plan.Learned(_tiny_model()), observe.SegmentRenderer())
+        seen, draw = [], ep.renderer
+        ep.renderer = lambda a: (seen.append((len(ep.placed), a.copy())), draw(a))[1]
+        ep.run()
+        world = plan.oracle_world(ep.placed[:1])
+        drawn = [a for n, A in seen if n == 1 for a in A]  # the second step's samples, with one cube placed
+        inside[lift] = sum(world.reset(ep.placed[:1] + [plan.action_block(a)]) or world.overlaps(1, margin=1e-3) for a in drawn)
+    assert inside[False] > 0 and inside[True] == 0, inside
+
+
 # -- line 6 and the learned model ------------------------------------------------------------------
 def test_fast_segments_equal_data_render_segment():
     r = observe.SegmentRenderer()
