@@ -37,8 +37,7 @@ Sampling one pair (``sample_pair``)
 - the held block: half the time above a random resting block, otherwise x ~ U[-1.75, 1.75],
   y ~ U[-0.5, 0], z ~ U[0, 3]; resampled until it overlaps nothing.  I0 is rendered now.
   Beyond the paper, ``--off-support F`` first puts a share F of held blocks above a resting block
-  but 0.3-1.0 off its centre, so that more of them tip or slide off; ``--beside F`` draws a share F
-  of held blocks beside a resting block, overlapping it, and releases them where a hand can.
+  but 0.3-1.0 off its centre, so that more of them tip or slide off.
 - release and settle (cap 1000 steps = 2 s, the original's fixed horizon); I1 is rendered.
 
 Steady state (``World.settle``): every active block's linear and angular speed (|qvel| of its free
@@ -481,8 +480,7 @@ def random_yaw(shape: str, rng: np.random.Generator) -> np.ndarray:
     return yaw_quat(0.0 if shape == "horizontal_rectangle" else rng.uniform(0, np.pi))
 
 
-def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4, off_support: float = 0.0,
-                beside: float = 0.0) -> dict:
+def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4, off_support: float = 0.0) -> dict:
     """Sample one (I0, I1) pair; ``world`` needs capacity for K blocks of every shape.
     Returns unpadded arrays (N = number of blocks, held block first) and a few counters.
 
@@ -490,14 +488,7 @@ def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4, of
     held blocks put above a resting block but shifted sideways off its centre, |dx| ~ U[0.3, 1.0],
     dy ~ U[-0.25, 0.25], so that some tip or slide off their support and some stay.  Planning
     places blocks like that (an upper block before one of its two supports); the original rule
-    drops either straight above a block's centre or at random, where few land on an edge.
-
-    ``beside`` (not in the paper; 0 keeps the original sampling, draw for draw): the share of pairs
-    whose I0 shows the held block beside a resting block at its height, overlapping it by 0-0.3
-    across (in x or in depth).  That is how line 6 draws a sampled block next to a placed one that
-    sits a little off its goal.  I1 is what a hand's release gives: the block raised by 0.05 until
-    it overlaps nothing (as ``World.drop`` raises it), then let go onto the neighbour's edge."""
-    side_by_side = beside > 0 and rng.random() < beside
+    drops either straight above a block's centre or at random, where few land on an edge."""
     n_rest = int(rng.integers(1, max_resting + 1))
     shapes = [SHAPES[i] for i in rng.integers(0, 3, n_rest + 1)]  # shapes[0] is the held block
     rest = [Block(s, [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0), float(z)], random_yaw(s, rng), random_rgb(rng))
@@ -507,26 +498,6 @@ def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4, of
     world.hold(0)  # the held block waits out of view while the platform settles
     steps_rest = world.settle(max_steps=2000)
     settled = world.blocks()
-    if side_by_side:  # beside a resting block, overlapping it, as line 6 may draw it (not in the paper)
-        b, axis = settled[1 + int(rng.integers(n_rest))], int(rng.integers(2))
-        pos = b.pos.copy()
-        pos[axis] += rng.choice([-1.0, 1.0]) * (HALF[b.shape][axis] + HALF[held.shape][axis] - rng.uniform(0.0, 0.3))
-        pos[1 - axis] += rng.uniform(-0.2, 0.2)
-        pos[2] += rng.uniform(-0.1, 0.1)
-        held.pos = pos
-        world.set_block(0, held)
-        world.hold(0)
-        raise_it = world.overlaps(0, margin=1e-3)  # (its forward pass also puts the held block where I0 draws it)
-        I0, M0, S0 = world.render(), world.masks(), world.blocks()
-        while raise_it and held.pos[2] < 8:  # the hand: raised until it overlaps nothing
-            held.pos[2] += 0.05
-            world.set_block(0, held)
-            world.hold(0)
-            raise_it = world.overlaps(0, margin=1e-3)
-        world.release(0)
-        steps_drop = world.settle(max_steps=1000)
-        I1, M1, S1 = world.render(), world.masks(), world.blocks()
-        return dict(I0=I0, I1=I1, M0=M0, M1=M1, S0=S0, S1=S1, steps=steps_rest + steps_drop, tries=1)
     for tries in range(1, 101):
         if off_support > 0 and rng.random() < off_support:  # above a block, off its centre (not in the paper)
             b = settled[1 + int(rng.integers(n_rest))]
@@ -595,13 +566,11 @@ class DataConfig:
     "render shadow maps (the goal images have them; far slower per frame: results/NOTES.md gives the cost)"
     off_support: float = 0.0
     "share of held blocks placed above a resting block but off its centre, to tip or slide off (not in the paper; 0 = the original sampling)"
-    beside: float = 0.0
-    "share of pairs whose held block is drawn beside a resting block, overlapping it by up to 0.3, and released where a hand can (not in the paper; 0 = the original sampling)"
 
 
 DATA_PRESETS = {"tiny": dict(n=1024, out="data/tiny", shard=256), "paper": dict(n=60000, out="data/train")}
-_STORED = ("n", "seed", "shard", "shadows", "off_support", "beside")  # config fields written to config.json
-_DEFINING = ("n", "seed", "shadows", "off_support", "beside")  # those that define the data (the shard size is only its layout)
+_STORED = ("n", "seed", "shard", "shadows", "off_support")  # config fields written to config.json
+_DEFINING = ("n", "seed", "shadows", "off_support")  # those that define the data (the shard size is only its layout)
 
 
 def pad_pair(p: dict, K: int = K) -> dict:
@@ -650,7 +619,7 @@ def _gen_shard(args) -> tuple[int, float, int]:
     lo, hi = idx * cfg.shard, min((idx + 1) * cfg.shard, cfg.n)
     pairs, steps = [], 0
     for i in range(lo, hi):
-        p = sample_pair(world, np.random.default_rng([cfg.seed, i]), off_support=cfg.off_support, beside=cfg.beside)
+        p = sample_pair(world, np.random.default_rng([cfg.seed, i]), off_support=cfg.off_support)
         steps += p["steps"]
         pairs.append(pad_pair(p))
     write_shard(path, pairs)
@@ -675,11 +644,9 @@ def generate(cfg: DataConfig) -> None:
         raise UserError("--shard and --workers must be positive")
     if not 0.0 <= cfg.off_support <= 1.0:
         raise UserError(f"--off-support is a share of the pairs, in [0, 1]; got {cfg.off_support}")
-    if not 0.0 <= cfg.beside <= 1.0:
-        raise UserError(f"--beside is a share of the pairs, in [0, 1]; got {cfg.beside}")
     out = Path(cfg.out)
     if (out / "config.json").exists():  # resume: the data is the stored one, in the stored shard size
-        old = {"off_support": 0.0, "beside": 0.0, **json.loads((out / "config.json").read_text())}  # older folders: the original sampling
+        old = {"off_support": 0.0, **json.loads((out / "config.json").read_text())}  # older folders: the original sampling
         if old.get("n") < cfg.n and all(old.get(k) == getattr(cfg, k) for k in _DEFINING if k != "n"):
             # pair i depends on (seed, i) alone, so a dataset grows by adding pairs n_old .. n-1
             last = shard_paths(dataclasses.replace(cfg, n=old["n"], shard=old["shard"]))[-1]

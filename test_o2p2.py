@@ -172,24 +172,6 @@ def test_off_support_drops_sit_beside_a_block_centre_and_zero_keeps_the_original
     assert rc == 2 and "--off-support is a share" in log and "Traceback" not in log
 
 
-def test_beside_draws_the_held_block_inside_a_neighbour_and_releases_it_where_a_hand_can(tmp_path):
-    w = data.World(data.K)
-    a = data.sample_pair(w, np.random.default_rng([0, 3]))
-    b = data.sample_pair(w, np.random.default_rng([0, 3]), beside=0.0)
-    np.testing.assert_array_equal(a["I1"], b["I1"])  # the flag off draws exactly what the original rule drew
-    moved = []
-    for i in range(8):
-        p = data.sample_pair(w, np.random.default_rng([9, i]), beside=1.0)
-        h, s = p["S0"][0], p["S0"][1:]  # I0: the held block beside a resting one at its height, overlapping it across
-        assert any(abs(h.pos[2] - r.pos[2]) <= 0.1 and min(data.HALF[h.shape][k] + data.HALF[r.shape][k] - abs(h.pos[k] - r.pos[k])
-                                                           for k in (0, 1)) >= -1e-6 for r in s), (h.pos, [r.pos for r in s])
-        assert p["M0"][0].any()  # and I0 draws it where it is, not where it waited
-        moved.append(np.linalg.norm(p["S1"][0].pos[:2] - h.pos[:2]) > 0.3)
-    assert 0 < sum(moved) < 8, moved  # released above the neighbour's edge, some slide or tip off and some stay
-    rc, log = run("data.py", "--n", "4", "--beside", "-1", "--out", str(tmp_path / "o"))
-    assert rc == 2 and "--beside is a share" in log and "Traceback" not in log
-
-
 def test_random_goal_takes_its_shapes_and_leaves_the_world_cache_whole():
     g = data.random_goal(np.random.default_rng(3), 3, shapes=("cube", "horizontal_rectangle"))
     assert {b.shape for b in g["blocks"]} <= {"cube", "horizontal_rectangle"} and len(g["blocks"]) == 3
