@@ -197,7 +197,7 @@ WRAPS = {"": lambda fn, *a: fn(*a), "blocks": blocks, "watched": watched}  # how
 # ----------------------------------------------------------------------------------------------
 def zygote() -> None:
     """``python -m assignments.sandbox --zygote``: read one JSON request a line (argv for
-    ``python -m assignments.check``, a log path), fork a child that runs it in a new session with its
+    ``python -m assignments.check``, a log path), fork a child that runs it in a new process group with its
     output in the log and none of this process's pipes, and answer {"pid"} at once and {"status"} when
     it ends.  It imports the project but never assignments.reference, and runs no torch op itself."""
     import json
@@ -207,7 +207,7 @@ def zygote() -> None:
     for line in sys.stdin:
         req = json.loads(line)
         pid = os.fork()
-        if pid == 0:  # the child: its own session, the log as stdout and stderr, no pipe back to this process
+        if pid == 0:  # the child: its own process group, the log as stdout and stderr, no pipe back to this process
             os.setsid()
             log = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
             os.dup2(os.open(os.devnull, os.O_RDONLY), 0), os.dup2(log, 1), os.dup2(log, 2)
