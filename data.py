@@ -345,12 +345,18 @@ class World:
         (Planning's Algorithm 1, line 15, and the oracles' simulator.)"""
         block = Block(block.shape, block.pos.copy(), block.quat, block.rgb)
         self.reset(placed + [block])
-        i = len(placed)
-        while self.overlaps(i, margin=1e-3) and block.pos[2] < 8:
-            block.pos[2] += 0.05
-            self.set_block(i, block)
+        self.raise_clear(len(placed), block)
         self.settle(max_steps=settle_steps)
         return self.blocks()
+
+    def raise_clear(self, i: int, block: Block, forward: bool = True) -> Block:
+        """Active block ``i``, at ``block``'s pose, raised by 0.05 until it overlaps nothing: where
+        a hand that cannot put a block inside another lets go (``drop``; plan.hand_lift shows line 6
+        the same pose).  ``block`` is raised in place and returned."""
+        while self.overlaps(i, margin=1e-3, forward=forward) and block.pos[2] < 8:
+            block.pos[2] += 0.05
+            self.set_block(i, block)
+        return block
 
     # -- rendering --------------------------------------------------------------------------
     def _render128(self, segmentation: bool) -> np.ndarray:

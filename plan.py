@@ -628,10 +628,7 @@ def hand_lift(actions: np.ndarray, placed: list[Block]) -> np.ndarray:
         for m in np.flatnonzero(near & (actions[:, A_SHAPE] == shape)):
             b = action_block(out[m])
             world.set_block(len(placed), b)
-            while world.overlaps(len(placed), margin=1e-3, forward=False) and b.pos[2] < 8:
-                b.pos[2] += 0.05
-                world.set_block(len(placed), b)
-            out[m, A_Z] = b.pos[2]
+            out[m, A_Z] = world.raise_clear(len(placed), b, forward=False).pos[2]
     return out
 
 

@@ -19,12 +19,12 @@ one label:
                0.4 across (x, y), or 0.4 below both its release and its goal height (it tipped,
                slid or fell off, or was knocked down later)
     missed     the same, but it rests where it was released: the place itself was wrong
+    colour     the right place, mostly colour (the rgb term of block_error is the larger)
 
 A block that fell is then replayed in MuJoCo (``support_off``): its goal block dropped at exactly
 its goal pose onto the blocks as they were built below it.  If that falls too, the blocks below
 were off (within the metric's threshold, but not where this block needs them), and no better
 release of this block alone would have stood; if it stands, this block's own release was wrong.
-    colour     the right place, mostly colour (the rgb term of block_error is the larger)
 
 "Rests on": goal block k's bottom is within ``tol`` of goal block j's top, and their axis-aligned
 footprints (half sizes from data.HALF, yaw ignored) overlap.  The built blocks are read in their
@@ -106,7 +106,7 @@ def support_off(r: dict, t: int) -> bool:
     from data import scene_world
     g = Block(**r["goal"][int(r["actions"][t]["goal_object"])])
     after = scene_world(len(r["goal"]) + 1).drop([Block(**b) for b in r["built"][:t]], g)[-1]
-    return bool(np.hypot(*(after.pos[:2] - g.pos[:2])) > HALF_BLOCK or after.pos[2] < g.pos[2] - HALF_BLOCK)
+    return fell(dict(zip("xyz", g.pos)), after, g)  # released at its goal pose
 
 
 def classify_build(r: dict, threshold: float = 0.2) -> dict:

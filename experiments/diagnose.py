@@ -104,8 +104,7 @@ def scan(ep: Episode, blocks: list, order: list, t: int, o_goal: torch.Tensor, c
                       for i, b in zip(order[: t + 1], after)))
     m = float(offsets[int(np.argmin(d))])
     extra = dict(goal_z=round(float(blocks[order[t]].pos[2]), 3))
-    if nophys is not None:
-        nophys.placed = ep.placed
+    if nophys is not None:  # its placed blocks are ep's (diagnose sets both)
         extra["model_offset_nophysics"] = float(offsets[int(np.argmin(common.score(nophys, a, o_goal)[0].numpy()))])
     c = None if chosen is None else round(float(chosen[col] - true[col]), 3)  # the search's offset
     lo = hi = int(np.argmin(np.abs(offsets)))  # offset 0
@@ -149,7 +148,7 @@ def scan_summary(rows: list[dict], key: str = "scan") -> dict:
     return out
 
 
-def SCAN_FLAGS(cfg) -> tuple:
+def scans_asked(cfg) -> tuple:
     """(axis, row key, asked for) of each scan."""
     return ("x", "scan", cfg.scan_x), ("y", "scan_y", cfg.scan_y), ("z", "scan_z", cfg.scan_z)
 
@@ -195,7 +194,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
                                  perception_ok=bool(g_true_np[0] == k), physics_ok=bool(g_true[0] == k), best_ok=bool(ok)))
                 aimed = (cost(best["x"][None], ours)[1][0] == k
                          and data.SHAPES[int(best["x"][plan.A_SHAPE])] == blocks[k].shape)  # the search chose block k
-                for ax, key, on in SCAN_FLAGS(cfg):
+                for ax, key, on in scans_asked(cfg):
                     if on and blocks[k].pos[2] > cfg.scan_above:
                         rows[-1][key] = scan(ours, blocks, order, t, O_goal[[k]], cfg, ax, best["x"] if aimed else None, nophys)
     renderer.close()
@@ -206,7 +205,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict:
         sampling=sum(r["d_best"] > r["d_true"] for r in rows) / n,
         model=sum(r["d_best"] <= r["d_true"] and not r["best_ok"] for r in rows) / n,
         best_action_ok=sum(r["best_ok"] for r in rows) / n)
-    scans = {ax: scan_summary([r for r in rows if key in r], key) for ax, key, on in SCAN_FLAGS(cfg) if on}
+    scans = {ax: scan_summary([r for r in rows if key in r], key) for ax, key, on in scans_asked(cfg) if on}
     out = Path(cfg.out or "runs/plan/diagnose")
     util.write_json(out / "diagnose.json", dict(blame=blame, search=cfg.search, steps=rows, config=asdict(cfg),
                                                 **{f"scan_{ax}": v for ax, v in scans.items()}))
