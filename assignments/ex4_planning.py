@@ -28,8 +28,8 @@ import plan  # noqa: F401  (read plan.ActionDist and the Algorithm 1 listing abo
 
 
 def nearest_goal(o_bar: torch.Tensor, O_goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Lines 11-12.  o_bar (M, D), O_goal (R, D) -> d (M,) float, g (M,) int64: g_m is the index i
-    of the nearest goal object, a row number of O_goal."""
+    """Lines 11-12.  o_bar (M, D), O_goal (R, D) -> d (M,) float64, g (M,) int64: g_m is the index i
+    of the nearest goal object, a row number of O_goal; compute the distances in float64."""
     # YOUR CODE HERE
     raise NotImplementedError
 

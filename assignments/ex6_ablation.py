@@ -98,7 +98,7 @@ def main(argv=None) -> str:
                                 description="Exercise 6: train --tiny with and without physics, print the table.")
     p.add_argument("--variants", default="physics,nophysics", help=f"comma-separated, of {', '.join(VARIANTS)}")
     p.add_argument("--minutes", type=float, default=3.5, help="training budget per variant (0 = none: use --steps)")
-    p.add_argument("--steps", type=int, default=0, help="step cap per variant (0 = the tiny preset's 6000)")
+    p.add_argument("--steps", type=int, default=0, help=f"step cap per variant (0 = the tiny preset's {train.PRESETS['tiny']['steps']})")
     p.add_argument("--data", default="data/tiny", help="dataset folder (made with the tiny preset if missing)")
     p.add_argument("--heldout", type=int, default=64, help="last pairs of the dataset held out")
     p.add_argument("--out", default="runs/ex6", help="one run folder per variant under here, and table.md")
