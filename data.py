@@ -40,21 +40,17 @@ Sampling one pair (``sample_pair``)
   but 0.3-1.0 off its centre, so that more of them tip or slide off.
 - release and settle (cap 1000 steps = 2 s, the original's fixed horizon); I1 is rendered.
 
-Steady state (``World.settle``): every active block's linear and angular speed (|qvel| of its free
-joint, m/s and rad/s) stays below ``STEADY_TOL`` = 0.005 for ``STEADY_PATIENCE`` = 50 consecutive
-steps (0.1 s; checked every 10 steps), or the step cap is reached.  The original simply ran a
-fixed number of steps; the early stop gives the same resting state (the speeds are ~0) at a third
-of the cost.
+Steady state (``World.settle``): every block's |qvel| stays below ``STEADY_TOL`` for
+``STEADY_PATIENCE`` steps, or the step cap is reached.  The original ran a fixed number of steps;
+the early stop gives the same resting state at a third of the cost.
 
 Stored per pair, padded to K = 5 objects with ``valid``: I0, I1 (uint8 64x64x3); M0, M1 visible
 masks (K, 64, 64); shape id, pos, quat (w, x, y, z) in both; rgb.  The held block is object 0.
 
 The file follows that order: the scene and ``World`` (physics, rendering, masks), sampling a pair,
 storing pairs (shards, generation, resume, loading), then the goals.  The world is also what
-planning acts in (Sec. 2.5, Algorithm 1, line 15): ``World.drop`` releases a block among placed
-ones, ``random_goal`` makes new goal structures, ``true_action`` is the action that rebuilds a goal
-block.  The plumbing every script shares (``cli``, ``Progress``, atomic writes, a PNG codec,
-``UserError``) is util.py.
+planning acts in (Sec. 2.5, Algorithm 1, line 15: ``World.drop``); ``random_goal`` makes new goal
+structures.  The plumbing every script shares is util.py.
 """
 from __future__ import annotations
 
@@ -342,10 +338,11 @@ class World:
         """Hold ``block`` at its pose beside the ``placed`` blocks, release it, let everything
         settle; returns the new state (``placed`` then the new block).  A hand cannot put a block
         inside another: a pose that overlaps something is raised by 0.05 until it overlaps nothing.
+        ``self.let_go`` keeps the pose it was let go at, the hand's own record (plan.Episode.released).
         (Planning's Algorithm 1, line 15, and the oracles' simulator.)"""
         block = Block(block.shape, block.pos.copy(), block.quat, block.rgb)
         self.reset(placed + [block])
-        self.raise_clear(len(placed), block)
+        self.let_go = self.raise_clear(len(placed), block)
         self.settle(max_steps=settle_steps)
         return self.blocks()
 
@@ -467,8 +464,7 @@ def visible_masks(seg: np.ndarray, geoms: np.ndarray) -> np.ndarray:
 
 
 def render_segment(world: World, block: Block) -> tuple[np.ndarray, np.ndarray]:
-    """Algorithm 1, line 6: observe an action as a segment, the block held at its pose alone in
-    the scene and the image masked to it.  ``world`` must have room for one ``block.shape``.
+    """Algorithm 1, line 6: the block alone at its pose in ``world``, the image masked to it.
     Returns (segment uint8 (64, 64, 3), mask bool (64, 64))."""
     world.reset([block])
     mask = world.masks()[0]  # (64, 64)
@@ -487,14 +483,12 @@ def random_yaw(shape: str, rng: np.random.Generator) -> np.ndarray:
 
 
 def sample_pair(world: World, rng: np.random.Generator, max_resting: int = 4, off_support: float = 0.0) -> dict:
-    """Sample one (I0, I1) pair; ``world`` needs capacity for K blocks of every shape.
-    Returns unpadded arrays (N = number of blocks, held block first) and a few counters.
+    """Sample one (I0, I1) pair (``world`` holds K blocks of every shape): unpadded arrays (N
+    blocks, held block first) and a few counters.
 
     ``off_support`` (not in the paper; 0 keeps the original sampling, draw for draw): the share of
-    held blocks put above a resting block but shifted sideways off its centre, |dx| ~ U[0.3, 1.0],
-    dy ~ U[-0.25, 0.25], so that some tip or slide off their support and some stay.  Planning
-    places blocks like that (an upper block before one of its two supports); the original rule
-    drops either straight above a block's centre or at random, where few land on an edge."""
+    held blocks put above a resting block but off its centre, |dx| ~ U[0.3, 1.0], dy ~ U[-0.25,
+    0.25], so that some tip or slide off, as blocks the planner places on an edge do."""
     n_rest = int(rng.integers(1, max_resting + 1))
     shapes = [SHAPES[i] for i in rng.integers(0, 3, n_rest + 1)]  # shapes[0] is the held block
     rest = [Block(s, [rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0), float(z)], random_yaw(s, rng), random_rgb(rng))
@@ -540,11 +534,8 @@ def drop_pair(world: World, placed: list[Block], held: Block, settle_steps: int 
     """
     held = Block(held.shape, held.pos.copy(), held.quat, held.rgb)
     world.reset([held] + list(placed))
+    world.raise_clear(0, held)
     world.hold(0)
-    while world.overlaps(0, margin=1e-3) and held.pos[2] < 8:
-        held.pos[2] += 0.05
-        world.set_block(0, held)
-        world.hold(0)
     I0, M0, S0 = world.render(), world.masks(), world.blocks()
     world.release(0)
     steps = world.settle(max_steps=settle_steps)
@@ -706,8 +697,10 @@ def load_dataset(folder) -> dict[str, np.ndarray]:
                         f"`python data.py --out {folder}` (or --tiny)")
     cfg = json.loads((folder / "config.json").read_text())
     if "files" in cfg:  # a dataset of planner builds (experiments/planner_pairs.py): shards of any size
-        return {k: np.concatenate([q[k] for q in map(load_shard, [folder / f for f in cfg["files"]])])
-                for k in load_shard(folder / cfg["files"][0])} if cfg["files"] else _empty(folder)
+        if not cfg["files"]:
+            raise UserError(f"{folder} holds no pairs yet: let its collection (experiments/planner_pairs.py) write a shard")
+        parts = [load_shard(folder / f) for f in cfg["files"]]
+        return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
     paths = shard_paths(DataConfig(n=cfg["n"], shard=cfg["shard"], out=str(folder)))
     missing = [i for i, p in enumerate(paths) if not p.exists()]
     if missing:
@@ -722,10 +715,6 @@ def load_dataset(folder) -> dict[str, np.ndarray]:
             raise UserError(f"corrupt shard {p} ({type(e).__name__}): delete it and rerun "
                             f"`python data.py --out {folder} --n {cfg['n']} --seed {cfg['seed']}` to remake it")
     return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
-
-
-def _empty(folder):
-    raise UserError(f"{folder} holds no pairs yet: let its collection (experiments/planner_pairs.py) write a shard")
 
 
 def pad_objects(d: dict[str, np.ndarray], K: int) -> dict[str, np.ndarray]:

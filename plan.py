@@ -80,7 +80,7 @@ RECT = SHAPES.index("horizontal_rectangle")
 # shares the same budget), and line 14 takes the best action of every sample drawn (the paper does
 # not say which round's samples line 14 sees; README, Differences from the paper).
 def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, search, on_step=None, *,
-               embed=None, extra_cost=None, order=None, choose=None) -> list[dict]:
+               embed=None, extra_cost=None, order=None) -> list[dict]:
     """Algorithm 1 of the paper, line by line.  Every input is a function, so one loop serves all
     four methods (``Episode`` makes them for each):
 
@@ -96,7 +96,7 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
                     search); either way every draw is recorded for line 14
     on_step         optional callback with each step's record
 
-    Four optional hooks, for variants of the paper's algorithm (None, the default, is the paper's):
+    Three optional hooks, for variants of the paper's algorithm (None, the default, is the paper's):
 
     embed           actions (M, 8) numpy -> o_m torch (M, 1, D): replaces lines 6-8's
                     f_percept(observe(a)) (``observe`` is then not called), e.g. an embedder of
@@ -108,9 +108,6 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
     order           remaining (list of O_goal rows) -> the rows that may go next (``line14_order``,
                     --order bottom-up): lines 11-14 look only at those (None: all of them, the
                     paper's greedy line 14)
-    choose          (a_all (M', 8), d_all (M',), g_all (M',), rescore, O_goal) -> m*: line 14 over every
-                    sample scored, where rescore(a (R, 8)) -> (o_m, o_bar) (R, D) runs lines 6-10 again
-                    (``model_choice``, --order model; None: m* = argmin_m d_m)
 
     Returns one record per executed action: the action, its cost d (d_m*, plus extra_cost), the
     goal object removed, and all the samples scored for it with their costs.
@@ -142,11 +139,7 @@ def algorithm1(S_goal, percept, physics_new, observe, segment_placed, execute, s
         cost_fn.R = len(eligible)  # a search may also score against goal object r < R alone: cost_fn(a, r)
         search(cost_fn)  # 4-5 (13): sample and score M actions (search_actions: one CEM, or one per goal object)
         a_all, d_all, g_all = (np.concatenate([s[i] for s in scored]) for i in range(3))  # (M * iters, ...)
-        if choose is None:
-            m_star = int(np.argmin(d_all))  # 14: m* = argmin_m d_m
-        else:  # 14 (--order model)
-            m_star = choose(a_all, d_all, g_all, lambda a: score_actions(a, observe, percept, physics_new, O_curr, O_left,
-                                                                         embed)[:2], O_goal)
+        m_star = int(np.argmin(d_all))  # 14: m* = argmin_m d_m
         k = int(g_all[m_star])  #     g_m*, as an index into the original O_goal
         execute(a_all[m_star])  # 15: execute a_m* in MuJoCo ...
         remaining.remove(k)  #     ... and remove o_{g_m*}^goal from O_goal
@@ -195,25 +188,22 @@ def nearest_goal(o_bar: torch.Tensor, O_left: torch.Tensor) -> tuple[torch.Tenso
 # only a little of the way to where it lands (held_ratio ~0.96, results/NOTES.md), so a block placed
 # before its support can cost as little as one placed after.  --order bottom-up restricts lines
 # 11-14 to the goal objects left that may go next (``eligible``), read off the goal segments'
-# masks, the goal image alone (never the goal's states); --order model lets the model choose
-# (``model_choice``); ``greedy`` is the paper's line 14.
-ORDERS = ("greedy", "bottom-up", "model")
+# masks alone (never the goal's states); ``greedy`` is the paper's line 14.  (--order model, the
+# model choosing by its predicted movement, built 23.0 against 33.0 and left: NOTES section 19.)
+ORDERS = ("greedy", "bottom-up")
 LOW_ROWS = 6  # bottom-up: within this many pixel rows (about half a block) of the lowest goal segment left
 
 
-def check_order(order: str, weight: float = 0.0) -> str:
-    """``order`` when it is one of ORDERS and ``weight`` (--order-weight) is not negative, else one line.
+def check_order(order: str) -> str:
+    """``order`` when it is one of ORDERS, else one line.
 
-    >>> check_order("model", -1.0)
+    >>> check_order("model")
     Traceback (most recent call last):
     ...
-    util.UserError: --order-weight must be 0 or more: it charges each goal object's best sample for the movement f_physics predicts (a negative weight would reward it); got -1
+    util.UserError: unknown --order 'model': use one of greedy, bottom-up
     """
     if order not in ORDERS:
         raise UserError(f"unknown --order {order!r}: use one of {', '.join(ORDERS)}")
-    if not weight >= 0:
-        raise UserError(f"--order-weight must be 0 or more: it charges each goal object's best sample for the movement "
-                        f"f_physics predicts (a negative weight would reward it); got {weight:g}")
     return order
 
 
@@ -246,8 +236,8 @@ def line14_order(order: str, masks: np.ndarray):
     True
     """
     check_order(order)
-    if order in ("greedy", "model"):
-        return None  # 14: m* = argmin_m d_m over every goal object left (the paper; model: ``model_choice``)
+    if order == "greedy":
+        return None  # 14: m* = argmin_m d_m over every goal object left (the paper)
     low = lowest_rows(np.asarray(masks, bool))  # (N,)
 
     def eligible(remaining: list[int]) -> list[int]:
@@ -257,56 +247,14 @@ def line14_order(order: str, masks: np.ndarray):
     return eligible
 
 
-W_ORDER = 10.0  # --order model: the weight of the predicted movement (pixel_terms' units)
-
-
 def goal_scale(O_goal: torch.Tensor) -> float:
     """c, the mean distance between the goal's object vectors (O_goal (N, D); one object: its norm),
-    which puts pixel terms in the units of d_m whatever the model's scale (``model_choice``,
-    ``sawyer_sim.pixel_terms``).
+    which puts pixel terms in the units of d_m whatever the model's scale (``sawyer_sim.pixel_terms``).
 
     >>> goal_scale(torch.tensor([[0.0, 0.0], [3.0, 4.0]])), goal_scale(torch.tensor([[3.0, 4.0]]))
     (5.0, 5.0)
     """
     return float(torch.pdist(O_goal).mean()) if len(O_goal) > 1 else float(O_goal.norm(dim=1).mean())
-
-
-def model_choice(f_render, w: float = W_ORDER):
-    """--order model: line 14 chooses among the goal objects by the model itself.  Each goal
-    object g that some sample aimed at offers its best sample m_g; line 14 takes
-
-        m* = argmin_g  d_{m_g} + w * c * L2(f_render(o_m_g), f_render(o_bar_m_g))
-
-    Sec. 3.4's before/after-physics term (``sawyer_sim.pixel_terms``' w_move, the same units: c is
-    the mean distance between goal object vectors), here only in the choice among goal objects,
-    not within one goal object's search: a block that f_physics predicts to move (to fall) costs
-    more.  f_render: O (B, 1, D) -> (I_hat (B, 3, 64, 64), ...).
-
-    Two goal objects, sample 1 aimed at goal 1 closer (d 1 against 2) but predicted to move by 1
-    pixel unit, so goal 0's sample wins at w = 1 (c = 1 here, the goal vectors 1 apart):
-
-    >>> f = lambda O: (O[:, 0, :1, None, None].expand(-1, 3, 64, 64),)   # paints the first number
-    >>> a, d, g = np.zeros((2, 8)), np.array([2.0, 1.0]), np.array([0, 1])
-    >>> rescore = lambda a: (torch.zeros(len(a), 2), torch.tensor([[0.0, 0], [1, 0]])[:len(a)])
-    >>> model_choice(f, 1.0)(a, d, g, rescore, torch.tensor([[0.0, 0], [1, 0]])), model_choice(f, 0.0)(a, d, g, rescore, torch.eye(2))
-    (0, 1)
-    """
-    @torch.no_grad()
-    def choose(a_all, d_all, g_all, rescore, O_goal) -> int:
-        ks = np.unique(g_all)  # the goal objects some sample aimed at
-        cand = np.array([np.flatnonzero(g_all == k)[np.argmin(d_all[g_all == k])] for k in ks])  # m_g   (R,)
-        o_m, o_bar = rescore(a_all[cand])  # lines 6-10 again, for these R actions   (R, D) each
-        I = f_render(torch.cat([o_m, o_bar])[:, None])[0].double()  # f_render(o_m), f_render(o_bar)   (2R, 3, 64, 64)
-        move = ((I[:len(cand)] - I[len(cand):]) ** 2).mean((1, 2, 3)).numpy()  # (R,)
-        return int(cand[np.argmin(d_all[cand] + w * goal_scale(O_goal.double()) * move)])
-
-    return choose
-
-
-def order_hooks(order: str, masks: np.ndarray, f_render=None, w: float = W_ORDER) -> dict:
-    """algorithm1's ``order`` and ``choose`` hooks for --order (greedy: neither, the paper's line 14)."""
-    return dict(order=line14_order(order, masks),
-                choose=model_choice(f_render, w) if order == "model" else None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -545,7 +493,8 @@ class Episode:
         self.method, self.goal, self.cfg, self.rng, self.learned, self.renderer = method, goal, cfg, rng, learned, renderer
         self.oracle = method in ORACLES
         self.world = scene_world(len(goal["blocks"]))  # the real world: line 15 and line 3
-        self.placed: list[Block] = []
+        self.placed: list[Block] = []  # the simulator's poses: line 3 renders them, score_build scores them
+        self.released: list[Block] = []  # the planner's own record: the pose line 15's hand let go of each block at
 
     def S_goal(self) -> torch.Tensor:
         img, masks = goal_views(self.goal)
@@ -571,8 +520,9 @@ class Episode:
             return to_segments(self.world.render(), self.world.masks())  # (n, 3, 64, 64)
 
     def lift(self, actions: np.ndarray) -> np.ndarray:
-        """--hand-lift: line 6 at the pose line 15 will release at (``hand_lift``); else the actions as drawn."""
-        return hand_lift(actions, self.placed) if self.cfg.hand_lift and self.placed else actions
+        """--hand-lift: line 6 at the pose line 15 will release at (``hand_lift``), judged against the
+        hand's record of its releases, never the simulator's poses; else the actions as drawn."""
+        return hand_lift(actions, self.released) if self.cfg.hand_lift and self.released else actions
 
     def observe(self, actions: np.ndarray) -> torch.Tensor:
         if not self.oracle:
@@ -590,6 +540,7 @@ class Episode:
     def execute(self, a: np.ndarray) -> None:
         with TIMERS("execute"):
             self.placed = self.world.drop(self.placed, action_block(a), self.cfg.settle_steps)
+            self.released.append(self.world.let_go)  # what the hand knows: where it let go, not where the block came to rest
 
     def search(self, cost_fn):
         iters, samples = (self.cfg.oracle_iters, self.cfg.oracle_samples) if self.oracle else (self.cfg.iters, self.cfg.samples)
@@ -599,36 +550,37 @@ class Episode:
     def run(self, on_step=None, **hooks) -> list[dict]:
         if isinstance(self.renderer, SegmentProcess) and not self.oracle:  # lines 6 and 8 overlapped, same values
             hooks.setdefault("embed", lambda a: self.renderer.encode(self.lift(a), self.percept))
-        f_render = None if self.oracle else (lambda O: self.learned.model.render(O, None))
-        for k, v in order_hooks(self.cfg.order, goal_views(self.goal)[1], f_render, self.cfg.order_weight).items():
-            hooks.setdefault(k, v)  # --order (greedy: None, None)
+        hooks.setdefault("order", line14_order(self.cfg.order, goal_views(self.goal)[1]))  # --order (greedy: None)
         return algorithm1(self.S_goal(), self.percept, self.physics_new, self.observe, self.segment_placed,
                           self.execute, self.search, on_step, **hooks)
 
 
-def hand_lift(actions: np.ndarray, placed: list[Block]) -> np.ndarray:
-    """Each action's release height raised by 0.05 until its block overlaps no placed block, as
-    ``World.drop`` raises it before it lets go (line 15): a hand cannot put a block inside another.
-    Beyond the paper (--hand-lift): line 6 then shows f_percept the pose the block is released from,
-    not one inside its neighbour, whose outcome the training pairs never show.  actions (M, 8).
+def hand_lift(actions: np.ndarray, released: list[Block]) -> np.ndarray:
+    """Each action's release height raised by 0.05 until its block overlaps none of the ``released``
+    blocks, as ``World.drop`` raises it before it lets go (line 15): a hand cannot put a block inside
+    another.  Beyond the paper (--hand-lift): line 6 then shows f_percept the pose the block is
+    released from, not one inside its neighbour, whose outcome the training pairs never show.  The
+    planner passes its hand's record of where it let go (``Episode.released``), never the
+    simulator's poses; a block that slid or fell after its release is then not where the record
+    says (results/NOTES.md section 22).  actions (M, 8).
 
     >>> a = np.array([[0, 0.2, 0, -0.1, 0, 1, 0, 0], [0, 2.0, 0, -0.1, 0, 1, 0, 0]])   # into a placed cube, beside it
     >>> hand_lift(a, [Block("cube", [0, 0, -0.1])])[:, A_Z].round(2).tolist()
     [0.7, -0.1]
     """
-    out, world = actions.copy(), oracle_world(placed)
+    out, world = actions.copy(), oracle_world(released)
     reach = {s: float(np.hypot(*HALF[s][:2])) for s in SHAPES}  # the farthest a footprint reaches at any yaw
-    P = np.array([b.pos for b in placed])  # (n, 3)
-    r_P = np.array([reach[b.shape] for b in placed])  # (n,)
+    P = np.array([b.pos for b in released])  # (n, 3)
+    r_P = np.array([reach[b.shape] for b in released])  # (n,)
     r_a = np.array([reach[SHAPES[int(k)]] for k in actions[:, A_SHAPE]])  # (M,)
     d = np.abs(actions[:, None, A_XYZ] - P[None])  # (M, n, 3)
     near = ((d[..., 0] < r_a[:, None] + r_P) & (d[..., 1] < r_a[:, None] + r_P) & (d[..., 2] < 0.8)).any(1)  # (M,) only these can overlap
     for shape in np.unique(actions[near, A_SHAPE]).astype(int):
-        world.reset(placed + [action_block(actions[np.flatnonzero(actions[:, A_SHAPE] == shape)[0]])])
+        world.reset(released + [action_block(actions[np.flatnonzero(actions[:, A_SHAPE] == shape)[0]])])
         for m in np.flatnonzero(near & (actions[:, A_SHAPE] == shape)):
             b = action_block(out[m])
-            world.set_block(len(placed), b)
-            out[m, A_Z] = world.raise_clear(len(placed), b, forward=False).pos[2]
+            world.set_block(len(released), b)
+            out[m, A_Z] = world.raise_clear(len(released), b, forward=False).pos[2]
     return out
 
 
@@ -753,13 +705,11 @@ class PlanConfig:
     search: str = "cem"
     "lines 4-5: cem (the paper's one CEM) | per-goal (one CEM per goal object left, on its distance alone; the same budget)"
     order: str = "greedy"
-    "line 14: greedy (the paper's: any goal object left) | bottom-up (only the lowest goal segments left, read off the goal image's masks) | model (each goal object's best sample, plus the predicted movement f_render shows); all beyond the paper"
-    order_weight: float = W_ORDER
-    "--order model: weight of the predicted movement of the new block (Sec. 3.4's before/after term)"
+    "line 14: greedy (the paper's: any goal object left) | bottom-up (only the lowest goal segments left, read off the goal image's masks; beyond the paper)"
     shape_floor: float = 0.02
     "CEM: no shape's probability drops below this"
     hand_lift: bool = False
-    "line 6 sees each sampled block where a hand can release it: raised by 0.05 until it overlaps no placed block, as line 15 (World.drop) raises it (not in the paper)"
+    "line 6 sees each sampled block where line 15's hand releases it: raised by 0.05 until it overlaps none of the poses the hand let go of the placed blocks at (not in the paper)"
     footprint: bool = True
     "x bounds per shape: a block's footprint stays where a cube's can be in the box (rectangles |x| <= 1.35); at the box edge a rectangle is cut by the image border and its segment passes for a cube's (results/NOTES.md)"
     settle_steps: int = 1000
@@ -783,7 +733,8 @@ class PlanConfig:
 PRESETS = {
     "tiny": dict(checkpoint="runs/tiny/ckpt.pt", iters=2, samples=100, oracle_iters=2, oracle_samples=30, limit=2),
     "paper": dict(iters=5, samples=1000, elite_frac=0.1, oracle_iters=5, oracle_samples=1000),
-}
+}  # --extended: the paper's budget and all beyond the paper that builds more, from what the planner knows (the
+PRESETS["extended"] = {**PRESETS["paper"], "order": "bottom-up", "hand_lift": True}  # goal masks, its hand's record)
 
 
 def check_method(method: str) -> str:
@@ -800,10 +751,7 @@ def check_config(cfg: PlanConfig) -> None:
     if cfg.limit < 0:
         raise UserError(f"--limit must be 0 (all goals) or a positive number, got {cfg.limit}")
     check_search(cfg.search)
-    check_order(cfg.order, cfg.order_weight)
-    if cfg.order == "model" and cfg.method in ORACLES:
-        raise UserError(f"--order model needs the learned f_render, which {cfg.method} has not: use --order greedy "
-                        f"or bottom-up")
+    check_order(cfg.order)
     for name in ("iters", "oracle_iters"):
         if getattr(cfg, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(cfg, name)}")
@@ -870,7 +818,7 @@ def build_set(set_dir: Path, goals: list[dict], method: str, cfg: PlanConfig, le
         r = dict(set=set_dir.name, id=goal["id"], method=method, success=s["success"], max_error=s["max_error"],
                  shapes_ok=s["shapes_ok"], errors=[m["error"] for m in s["matches"]], matches=s["matches"],
                  seconds_per_action=sec, seconds=sec * len(steps), goal=[b.to_json() for b in goal["blocks"]],
-                 built=[b.to_json() for b in ep.placed],
+                 built=[b.to_json() for b in ep.placed], released=[b.to_json() for b in ep.released],
                  actions=[dict(shape=SHAPES[int(st["action"][A_SHAPE])], x=st["action"][A_X], y=st["action"][A_Y],
                                z=st["action"][A_Z], yaw=st["action"][A_YAW], rgb=st["action"][A_RGB].tolist(),
                                d=st["d"], goal_object=st["goal_object"]) for st in steps])

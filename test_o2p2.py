@@ -618,7 +618,8 @@ def test_a_bottom_up_build_places_the_lower_block_first():
 
 def test_hand_lift_shows_line_6_no_block_inside_a_placed_one():
     """--hand-lift: after the first cube is placed, every sample line 6 draws overlaps nothing
-    (it was raised as World.drop raises it); without the flag some are drawn inside the cube."""
+    (it was raised as World.drop raises it) of the cube as the hand let it go; without the flag
+    some are drawn inside it."""
     goal = {"id": "two", "blocks": [Block("cube", [0.2, -0.25, -0.1], rgb=[0.1, 0.3, 0.9]),
                                     Block("cube", [0.2, -0.25, 0.7], rgb=[0.9, 0.2, 0.1])], "image": None, "masks": None}
     inside = {}
@@ -628,10 +629,23 @@ def test_hand_lift_shows_line_6_no_block_inside_a_placed_one():
         seen, draw = [], ep.renderer
         ep.renderer = lambda a: (seen.append((len(ep.placed), a.copy())), draw(a))[1]
         ep.run()
-        world = plan.oracle_world(ep.placed[:1])
+        world = plan.oracle_world(ep.released[:1])
         drawn = [a for n, A in seen if n == 1 for a in A]  # the second step's samples, with one cube placed
-        inside[lift] = sum(world.reset(ep.placed[:1] + [plan.action_block(a)]) or world.overlaps(1, margin=1e-3) for a in drawn)
+        inside[lift] = sum(world.reset(ep.released[:1] + [plan.action_block(a)]) or world.overlaps(1, margin=1e-3) for a in drawn)
     assert inside[False] > 0 and inside[True] == 0, inside
+
+
+def test_hand_lift_reads_the_hands_record_not_the_simulator():
+    """--hand-lift raises a sample out of the pose the hand let go at (Episode.released), so a
+    placed block that the simulator then moves (as a block that slides would) does not move the lift."""
+    goal = {"id": "one", "blocks": [Block("cube", [0.2, -0.25, -0.1])], "image": None, "masks": None}
+    ep = plan.Episode("ours", goal, plan.PlanConfig(hand_lift=True), np.random.default_rng(0), None, None)
+    ep.execute(np.array([0, 0.2, -0.25, -0.1, 0, 0.9, 0.2, 0.1]))  # line 15: a cube on the floor
+    assert len(ep.released) == 1 and np.allclose(ep.released[0].pos, ep.placed[0].pos, atol=0.06)
+    ep.placed = [Block("cube", [1.4, -0.25, -0.1])]  # the simulator's block moves away after the release
+    a = np.array([[0, 0.2, -0.25, 0.2, 0, 1, 0, 0], [0, 1.4, -0.25, 0.2, 0, 1, 0, 0]])  # into the record; into the moved block
+    assert ep.lift(a)[:, plan.A_Z].round(2).tolist() == [plan.hand_lift(a[:1], ep.released)[0, plan.A_Z].round(2), 0.2]
+    assert ep.lift(a)[0, plan.A_Z] > 0.6  # raised out of the record's cube (its top is at 0.5)
 
 
 # -- line 6 and the learned model ------------------------------------------------------------------
@@ -728,7 +742,7 @@ def test_unknown_method_lists_the_valid_ones():
 
 
 def test_unknown_order_lists_the_valid_ones():
-    with pytest.raises(UserError, match="unknown --order 'top-down': use one of greedy, bottom-up, model"):
+    with pytest.raises(UserError, match="unknown --order 'top-down': use one of greedy, bottom-up"):
         plan.main(["--order", "top-down", "--goals", str(GOALS / "pyramid")])
 
 

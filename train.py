@@ -1,7 +1,7 @@
 """train.py -- learning object representations, Section 2.4: perception, physics and rendering
 trained jointly on predicting I1 from the segments of I0.
 
-    python train.py --tiny       # makes data/tiny if missing, trains ~4 min on 2 cores, runs/tiny/
+    python train.py --tiny       # makes data/tiny if missing, trains 2,000 steps on one thread, runs/tiny/
     python train.py              # the default: medium sizes on data/train, 90 min budget on 2 cores, runs/default/
     python train.py --paper      # appendix sizes on data/train, 90 min budget, runs/paper/
 
@@ -148,7 +148,8 @@ class TrainConfig:
 
 PRESETS = {  # the bare command is the medium model (the dataclass defaults); results/ is written only with --export
     "tiny": dict(data="data/tiny", out="runs/tiny", heldout=64, D=64, percept_width=8, physics_hidden=128,
-                 render_width=8, batch=16, steps=6000, minutes=4.0, make_data=True, warmup=100, eval_every=500, vgg_batch=4),
+                 render_width=8, batch=16, steps=2000, minutes=0.0, make_data=True, warmup=100, eval_every=500, vgg_batch=4,
+                 threads=1),  # one thread: two threads on cores that other jobs keep busy ran 12x slower (NOTES 15)
     "paper": dict(out="runs/paper", D=256, percept_width=32, physics_hidden=512, render_width=32, vgg_batch=0),
 }
 

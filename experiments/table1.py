@@ -55,7 +55,7 @@ class Table1Config(plan.PlanConfig):
 
 
 REUSE_KEYS = ("checkpoint", "search", "iters", "samples", "elite_frac", "oracle_iters", "oracle_samples", "footprint",
-              "seed", "threshold", "order", "order_weight", "hand_lift")
+              "seed", "threshold", "order", "hand_lift")
 RETIRED = dict(action_range="train", goal_source="files", extra_terms=False, oracle_shadows=False,
                shadows=False)  # fields of summaries written before these variants left plan.py (a728ab4): reused only at these values
 
@@ -93,8 +93,7 @@ def entries(cfg: Table1Config) -> list[tuple[str, str, str]]:
     >>> entries(Table1Config(table_methods="ours:per-goal", order="bottom-up"))
     [('ours', 'per-goal', 'ours-per-goal-bottom-up')]
     """
-    tail = ("" if cfg.order == "greedy" else f"-{cfg.order}" + (f"{cfg.order_weight:g}" if cfg.order == "model" else "")) \
-        + ("-lift" if cfg.hand_lift else "")  # --hand-lift too
+    tail = ("" if cfg.order == "greedy" else f"-{cfg.order}") + ("-lift" if cfg.hand_lift else "")  # --hand-lift too
     out = []
     for tok in (t.strip() for t in cfg.table_methods.split(",") if t.strip()):
         m, _, search = tok.partition(":")

@@ -148,6 +148,38 @@ def test_a_single_rendered_block_is_not_split_and_the_layer_cut_splits_a_one_col
     w.close()
 
 
+def test_pixel_terms_render_each_sample_once_per_batch():
+    """The per-goal search scores each batch twice (against the nearest goal object, then against its
+    own): a second call with the same ``o_bar`` renders only what the first did not; frac 0.5
+    renders the best one of the two samples; a new batch renders again."""
+    import torch
+    import sawyer_sim as S
+    calls = []
+    f = lambda O: (calls.append(len(O)) or O[:, 0, :3, None, None].expand(-1, 3, 64, 64),)  # paints o's first 3 numbers
+    cost = S.pixel_terms(f, torch.eye(4)[:2], torch.zeros(2, 3, 64, 64), frac=0.5)
+    o_m, o_bar = torch.zeros(2, 4), torch.tensor([[0.0, 0, 0, 0], [1, 0, 0, 0]])
+    cost(None, o_m, o_bar, np.array([0, 0]))
+    cost(None, o_m, o_bar, np.array([1, 0]))
+    assert calls == [2]  # f_render(o_bar) and f_render(o_m) of one sample, once
+    cost(None, o_m, o_bar.clone(), np.array([1, 0]))
+    assert calls == [2, 2]
+
+
+def test_a_shaded_side_face_joins_its_block_and_the_rim_grows_as_a_blend():
+    import sawyer_sim as S
+    lowest = min(data.load_goals(GOALS / "sawyer")[22]["blocks"], key=lambda b: b.pos[2])  # a cube, its side face in shade
+    w = S.SawyerWorld(1)
+    w.reset([lowest])
+    img, (true,) = w.camera(), w.camera_masks()
+    w.close()
+    iou = lambda m: float((m & true).sum() / (m | true).sum())
+    plain = S.segment(img, S.SegConfig(nn_masks=False, face_w=0, blend=0.0), None)[1]
+    faces = S.segment(img, S.SegConfig(nn_masks=False, face_w=8, blend=0.0), None)[1]
+    blend = S.segment(img, S.SegConfig(nn_masks=False, face_w=8, blend=0.06), None)[1]
+    assert len(plain) == 2 and len(faces) == 1 and len(blend) == 1  # merge_similar joins the side face to its block
+    assert iou(blend[0]) > iou(faces[0]) + 0.02 and iou(blend[0]) > 0.95, (iou(faces[0]), iou(blend[0]))  # the rim: only blended pixels
+
+
 def test_probe_segments_on_two_goals_and_its_bad_input(tmp_path, capsys):
     out = tmp_path / "probe"
     cfg = util.cli(sawyer_eval.SawyerEvalConfig, sawyer_eval.PRESETS,
@@ -160,7 +192,7 @@ def test_probe_segments_on_two_goals_and_its_bad_input(tmp_path, capsys):
     assert summary["goal images"]["views"] == 2 and summary["recoloured goals"]["views"] == 8 and s["views"] == 1 + 2
     assert 0 <= s["right"] <= s["views"] and 0 < s["iou_mean"] <= 1
     saved = json.loads(out.with_suffix(".json").read_text())
-    assert saved["variant"] == "edge-aware" and len(saved["views"]) == 2 + 3 + 8 + 2
+    assert saved["variant"] == "edge-aware, grown into blends > 0.06 + side faces < 8 columns + layer cut" and len(saved["views"]) == 2 + 3 + 8 + 2
     # a goal set without masks.npz, and --seeds that are not numbers: one clear line each
     bare = tmp_path / "bare"
     bare.mkdir()
@@ -171,6 +203,8 @@ def test_probe_segments_on_two_goals_and_its_bad_input(tmp_path, capsys):
     assert rc == 2 and "--seeds '0,one': give comma-separated integers" in log and "Traceback" not in log, log
     rc, log = run("experiments.sawyer_eval", "--search", "per-goal", "--samples", "8")  # goals of 5 blocks need 10
     assert rc == 2 and "over 5 goal objects left" in log and "Traceback" not in log, log
+    rc, log = run("experiments.sawyer_eval", "--true-at", "goals")  # the places are goal, line3, embedder
+    assert rc == 2 and "--true-at takes a comma-separated list of goal, line3, embedder" in log and "Traceback" not in log, log
 
 
 def test_oracle_masks_build_a_one_block_goal(tmp_path):
@@ -275,11 +309,8 @@ def test_validate_builds_once_per_seed_and_prints_the_mean(tmp_path, capsys):
 def test_validate_table1_and_sawyer_refuse_an_unknown_order_in_one_line():
     for script in ("experiments.validate", "experiments.table1", "experiments.sawyer_eval"):
         rc, log = run(script, *(["results/o2p2_medium.pt"] if script.endswith("validate") else []), "--order", "sideways")
-        assert rc == 2 and "unknown --order 'sideways': use one of greedy, bottom-up, model" in log, (script, log)
+        assert rc == 2 and "unknown --order 'sideways': use one of greedy, bottom-up" in log, (script, log)
         assert "Traceback" not in log, log
-    for script in ("plan", "experiments.validate", "experiments.table1", "experiments.sawyer_eval"):  # a weight that rewards movement
-        rc, log = run(script, *(["results/o2p2_medium.pt"] if script.endswith("validate") else []), "--order", "model", "--order-weight", "-1")
-        assert rc == 2 and "--order-weight must be 0 or more" in log and "Traceback" not in log, (script, log)
 
 
 def test_validate_refuses_a_file_that_is_not_a_checkpoint_by_name():

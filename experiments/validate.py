@@ -18,7 +18,7 @@ at the paper's budget with the per-goal search, once, to report and never to cho
 
     python -m experiments.validate results/o2p2_medium.pt --first 30 --iters 5 --samples 1000 --search per-goal --out runs/test_split
 
-``--order bottom-up`` (or ``model``) builds them with plan.py's line-14 order of that name, and the
+``--order bottom-up`` builds them with plan.py's line-14 order of that name, and the
 run's folder and line say so.  ``order-error builds`` counts builds with a step aimed at a goal block whose support no earlier step
 aimed at (experiments/closed_loop.py).  The lines are also appended to OUT/validation.jsonl.  The
 checkpoints are the positional arguments; each is read before anything is built, and a file that
@@ -62,9 +62,7 @@ class ValidateConfig:
     search: str = "cem"
     "plan.py's --search, the same for every candidate (the test split, goals 30-49, is built with per-goal at 5 x 1000)"
     order: str = "greedy"
-    "plan.py's --order (line 14): greedy (the paper's), bottom-up or model"
-    order_weight: float = plan.W_ORDER
-    "plan.py's --order-weight (--order model)"
+    "plan.py's --order (line 14): greedy (the paper's) or bottom-up"
     hand_lift: bool = False
     "plan.py's --hand-lift (line 6 sees each block where the hand releases it)"
 
@@ -88,20 +86,19 @@ def validate(cfg: ValidateConfig, checkpoint: str, seed: int = 0) -> dict:
     name = f"{c.parent.parent.name}_{c.stem}" if c.parent.name == "snapshots" else c.stem  # RUN_stepN_Mmin
     out = Path(cfg.out) / (name + (f"_{cfg.search}" if cfg.search != "cem" else "")
                            + (f"_{cfg.order}" if cfg.order != "greedy" else "")
-                           + (f"_w{cfg.order_weight:g}" if cfg.order == "model" else "") + ("_lift" if cfg.hand_lift else "")
+                           + ("_lift" if cfg.hand_lift else "")
                            + (f"_seed{seed}" if seed else ""))
     pcfg = replace(plan.PlanConfig(), checkpoint=checkpoint, goals=str(validation_goals(cfg)), method="ours",
                    first=cfg.first, limit=cfg.limit, out=str(out), iters=cfg.iters, samples=cfg.samples,
-                   threads=cfg.threads, seed=seed, search=cfg.search, order=cfg.order,
-                   order_weight=cfg.order_weight, hand_lift=cfg.hand_lift)  # fixed, so candidates compare
+                   threads=cfg.threads, seed=seed, search=cfg.search, order=cfg.order, hand_lift=cfg.hand_lift)  # fixed, so candidates compare
     summary = plan.run(pcfg, quiet=True)
     s = closed_loop.shares(closed_loop.load_records(out))
     res = dict(checkpoint=checkpoint, built=summary["n_success"], n=summary["n"],
                per_set={k: sum(v) for k, v in summary["per_set"].items()},
                order_error_builds=s["builds_with_order_error"], first_error=s["first_error"],
                seconds_per_action=summary["seconds_per_action"], cem=summary["cem"], seed=seed, search=cfg.search,
-               order=cfg.order, order_weight=cfg.order_weight if cfg.order == "model" else None, hand_lift=cfg.hand_lift)
-    order = cfg.order + (f" (weight {cfg.order_weight:g})" if cfg.order == "model" else "") + ("  --hand-lift" if cfg.hand_lift else "")
+               order=cfg.order, hand_lift=cfg.hand_lift)
+    order = cfg.order + ("  --hand-lift" if cfg.hand_lift else "")
     print(f"validation {checkpoint}  --search {cfg.search}  --order {order}  seed {seed}  built {res['built']}/{res['n']}  "
           + "  ".join(f"{k} {res['per_set'].get(k, 0)}/{cfg.limit}" for k in SETS)
           + f"  order-error builds {res['order_error_builds']}/{res['n']}  s/action {res['seconds_per_action']:.2f}",
@@ -133,7 +130,7 @@ def main(argv=None):
     ckpts, flags = split_positional(sys.argv[1:] if argv is None else argv)
     cfg = util.cli(ValidateConfig, {}, flags, description=__doc__.split("\n")[0])
     plan.check_search(cfg.search)
-    plan.check_order(cfg.order, cfg.order_weight)
+    plan.check_order(cfg.order)
     if not ckpts:
         raise util.UserError("name one or more checkpoints, e.g. python -m experiments.validate results/o2p2_medium.pt")
     for c in ckpts:  # every candidate, before anything is built: "no checkpoint at ..." or "... is not an O2P2 checkpoint"
