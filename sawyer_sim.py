@@ -16,9 +16,13 @@ The method, in the paper's three parts:
       r, g, b / (r + g + b) differs by less than ``chroma_tol``, kept if >= ``min_pixels``).
       Ours do not link across colour edges (``--edge-aware``), so the 1-2 blended pixels of the 2x
       downsample do not chain two touching blocks into one; a component with no interior pixel
-      (the blended rim along a block's edge) joins the one it borders most (``--absorb-thin``);
-      last, each mask grows by one pixel (``--grow``; not in the paper's list): our training
-      masks (``data.visible_masks``) count the blended rim that the colour filter drops;
+      (the blended rim along a block's edge) joins the one it borders most (``--absorb-thin``).
+      Beyond the paper, the blocks' known shapes: a strip under ``--face-w`` columns beside a block,
+      of near chromaticity, is its side face in shade and joins it; experiments/sawyer_eval.py cuts
+      segments where the block layers meet (``--layer-cut``, the known block height, by ``refine``).
+      Last, each mask grows by one pixel (``--grow``; not in the paper's list), only into pixels
+      that are a blend of it (``--blend``): our training masks (``data.visible_masks``) count the
+      blended rim that the colour filter drops;
    3. every pixel of a segment replaced by the segment's mean colour (``--mean-fill``);
    4. each mask replaced by its nearest neighbour in pixel MSE among the masks of our rendered
       training set (``MaskIndex``, ``--nn-masks``).
@@ -38,16 +42,13 @@ The method, in the paper's three parts:
 The ablations are SawyerConfig's switches (so flags of experiments/sawyer_eval.py):
 ``--no-embedder`` observes sampled actions as plan.py does (rendered in the training world),
 ``--no-extra-terms``, ``--no-nn-masks``, ``--no-mean-fill``, ``--no-edge-aware``,
-``--no-absorb-thin``, ``--no-grow``; ``--oracle-masks`` (not the paper, an upper bound) puts
-MuJoCo's true visible masks in place of segmentation steps 1-2.
+``--no-absorb-thin``, ``--no-grow``, ``--face-w 0``, ``--blend 0``; ``--oracle-masks`` (not the
+paper, an upper bound) puts MuJoCo's true visible masks in place of segmentation steps 1-2.
 
-The robot.  We have no robot, so its closest honest stand-in is a 7-joint arm with a parallel
-gripper in MuJoCo (``SawyerWorld``, a ``data.World`` whose ``data.Scene`` adds the arm, the "real"
-look and a second camera).  It really picks each action's block (cubes and rectangles only: a
-pyramid has no two parallel faces for the fingers) from a supply area out of view, holds it by
-friction, and places it, driven by damped least-squares inverse kinematics; its camera's images
-differ from the training renders (``Look``: shadows, shiny materials, sensor noise, the arm in
-view, a pose 0.14 off).
+The robot.  Its closest honest stand-in: a 7-joint arm with a parallel gripper in MuJoCo
+(``SawyerWorld``) that really picks each action's block (cubes and rectangles: a pyramid has no two
+parallel faces for the fingers), holds it by friction and places it; its camera's images differ
+from the training renders (``Look``: shadows, shiny materials, noise, the arm in view, a pose 0.14 off).
 
 Letters in shape comments: M action samples, N goal objects, D object size, A = 8 numbers per action
 (columns observe.A_SHAPE, A_XYZ, A_YAW, A_RGB).
@@ -96,6 +97,8 @@ class SegConfig:
     merge_tol: float = 0.04  # then touching components whose mean chromaticities differ by less link (edge_aware only)
     absorb_thin: bool = True  # then components with no interior pixel (a 1-2 pixel rim) join the neighbour they border most
     grow: bool = True  # then each mask grows by one pixel (4-neighbours), as data.visible_masks' rims
+    face_w: int = 8  # beyond the paper (0: off): a strip this narrow beside a block, of near chromaticity, joins it (``merge_similar``)
+    blend: float = 0.06  # beyond the paper (0: off): grow only into pixels more than this blend of the mask (``grow``'s img)
 
 
 def colour_filter(img: np.ndarray, sat_min: float = 0.22, val_min: float = 0.25) -> np.ndarray:
@@ -142,11 +145,20 @@ def _link(right: np.ndarray, down: np.ndarray) -> np.ndarray:
             return lab
 
 
-def merge_similar(idx: np.ndarray, chroma: np.ndarray, merge_tol: float) -> np.ndarray:
+def merge_similar(idx: np.ndarray, chroma: np.ndarray, merge_tol: float, face_w: int = 0, face_tol: float = 0.09) -> np.ndarray:
     """Link touching components whose mean chromaticities differ by less than ``merge_tol`` (max
     over channels), closest pair first, means recomputed after each link: the faces of one block
     that an edge line cut apart.  Means of whole components cannot chain along a blend as pixels
-    do.  idx (H, W) component of each pixel (-1: none) -> idx with merged components relabelled 0..K'-1."""
+    do.  ``face_w`` > 0 (beyond the paper: blocks are boxes) also links, within ``face_tol``, a
+    component under ``face_w`` columns wide beside a wider one (left or right, within its rows
+    +-2): that block's side face in shade.  idx (H, W) component of each pixel (-1: none) -> idx
+    with merged components relabelled 0..K'-1.
+
+    >>> idx = np.full((6, 13), -1); idx[:, :10] = 0; idx[1:5, 10:12] = 1; c = np.full((6, 13, 3), 1 / 3)
+    >>> c[1:5, 10:12, 0] += 0.07    # a narrow strip, chromaticity 0.07 from the block beside it
+    >>> [np.unique(merge_similar(idx, c, 0.04, w)).tolist() for w in (0, 8)]
+    [[-1, 0, 1], [-1, 0]]
+    """
     idx = idx.copy()
     while True:
         K = idx.max() + 1
@@ -163,9 +175,15 @@ def merge_similar(idx: np.ndarray, chroma: np.ndarray, merge_tol: float) -> np.n
             return idx
         pairs = np.unique(np.sort(np.stack([a[touch], b[touch]], 1), 1), axis=0)  # (P, 2) touching components
         d = np.abs(means[pairs[:, 0]] - means[pairs[:, 1]]).max(1)
-        if d.min() >= merge_tol:
+        ok = d < merge_tol
+        if face_w:
+            R, C = [np.flatnonzero((idx == k).any(1)) for k in range(K)], [np.flatnonzero((idx == k).any(0)) for k in range(K)]
+            h = {tuple(sorted(q)) for q in zip(idx[:, :-1].ravel().tolist(), idx[:, 1:].ravel().tolist())}  # left-right pairs
+            face = lambda k, j: np.ptp(C[k]) < face_w <= np.ptp(C[j]) + 1 and R[j].min() - 2 <= R[k].min() and R[k].max() <= R[j].max() + 2
+            ok |= (d < face_tol) & np.array([(i, j) in h and (face(i, j) or face(j, i)) for i, j in pairs.tolist()])
+        if not ok.any():
             return idx
-        i, j = pairs[d.argmin()]
+        i, j = pairs[np.where(ok, d, np.inf).argmin()]
         idx[idx == j] = i
         idx[idx > j] -= 1
 
@@ -197,14 +215,14 @@ def absorb_thin(idx: np.ndarray) -> np.ndarray:
 
 def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.08, min_pixels: int = 20,
                edge_aware: bool = True, edge_tol: float = 0.05, merge_tol: float = 0.04,
-               absorb: bool = True) -> np.ndarray:
+               absorb: bool = True, face_w: int = 0, face_tol: float = 0.09) -> np.ndarray:
     """Connected components of ``keep`` (4-neighbours), two neighbours linked when their
     chromaticity rgb / (r + g + b) differs by less than ``chroma_tol`` (max over channels).
     With ``edge_aware``, pixels on a colour edge (``colour_edges``) do not link; afterwards each
-    joins the neighbouring component whose mean chromaticity is nearest (repeated until the
-    edge bands are filled); edge pixels with no component beside them link among themselves.
-    Without it, small steps chain across the blended pixels between two blocks and merge them.
-    With ``absorb``, components with no interior pixel then join a neighbour (``absorb_thin``).
+    joins the neighbouring component whose mean chromaticity is nearest (repeated until the edge
+    bands are filled; edge pixels with no component beside them link among themselves), then
+    ``merge_similar``.  With ``absorb``, components with no interior pixel then join a neighbour
+    (``absorb_thin``); with ``face_w``, side faces join their blocks (``merge_similar``).
     Components of at least ``min_pixels`` pixels, largest first, as bool (K, H, W).
 
     >>> img = np.zeros((4, 6, 3), np.uint8); img[:, :3] = (200, 30, 30); img[:, 3:] = (30, 30, 200)
@@ -247,23 +265,38 @@ def components(img: np.ndarray, keep: np.ndarray, chroma_tol: float = 0.08, min_
         idx = merge_similar(idx, chroma, merge_tol)
     if absorb:
         idx = absorb_thin(idx)
+    if face_w:  # side faces (beyond the paper), after the rims have joined their blocks
+        idx = merge_similar(idx, chroma, 0.0, face_w, face_tol)
     counts = np.bincount(idx[keep & (idx >= 0)], minlength=1) if keep.any() else np.zeros(0, int)
     order = [k for k in np.argsort(-counts, kind="stable") if counts[k] >= min_pixels]
     return np.stack([idx == k for k in order]) if order else np.zeros((0, H, W), bool)
 
 
-
-def grow(masks: np.ndarray) -> np.ndarray:
+def grow(masks: np.ndarray, img: np.ndarray | None = None, alpha_min: float = 0.06) -> np.ndarray:
     """Each mask (K, H, W) grown by one pixel to its 4 neighbours (masks may then overlap): the
     training masks' rule (``data.visible_masks``) counts the blended rim that the colour filter
-    drops.
+    drops.  With ``img`` (beyond the paper: the rim as a blend), neighbour p of mask pixel q joins
+    if x_p = alpha x_q + (1 - alpha) x_r (r beyond p) with alpha = <x_p - x_r, x_q - x_r> / |x_q - x_r|^2
+    > ``alpha_min`` (the 2x downsample's kernel [1, 3, 3, 1] / 8 leaves an edge pixel >= 1/8 block).
 
     >>> m = np.zeros((1, 3, 3), bool); m[0, 1, 1] = True
     >>> grow(m)[0].astype(int).tolist()
     [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
+    >>> img = np.zeros((1, 5, 3)); img[0, 2] = 200; img[0, 1] = 50   # 1/4 blended on the left, plain on the right
+    >>> m = np.zeros((1, 1, 5), bool); m[0, 0, 2] = True
+    >>> grow(m, img)[0].astype(int).tolist()
+    [[0, 1, 1, 0, 0]]
     """
     p = np.pad(masks, ((0, 0), (1, 1), (1, 1)))
-    return masks | p[:, :-2, 1:-1] | p[:, 2:, 1:-1] | p[:, 1:-1, :-2] | p[:, 1:-1, 2:]
+    if img is None:
+        return masks | p[:, :-2, 1:-1] | p[:, 2:, 1:-1] | p[:, 1:-1, :-2] | p[:, 1:-1, 2:]
+    (H, W), x, out = masks.shape[1:], np.pad(img.astype(np.float32), ((2, 2), (2, 2), (0, 0)), mode="edge"), masks.copy()
+    at = lambda dy, dx: x[2 + dy:2 + dy + H, 2 + dx:2 + dx + W]  # (H, W, 3) the image at each pixel + (dy, dx)
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):  # q = p - d in the mask, r = p + d
+        x_p, x_q, x_r = at(0, 0), at(-dy, -dx), at(dy, dx)
+        alpha = ((x_p - x_r) * (x_q - x_r)).sum(-1) / np.maximum(((x_q - x_r) ** 2).sum(-1), 1.0)  # (H, W)
+        out |= p[:, 1 - dy:1 - dy + H, 1 - dx:1 - dx + W] & (alpha > alpha_min)
+    return out
 
 
 class MaskIndex:
@@ -321,21 +354,20 @@ def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None,
     masks bool (K, 64, 64)).  Steps 1-4 of the module docstring; ``seg.mean_fill`` and
     ``seg.nn_masks`` switch steps 3 and 4 (the ablations).  ``true_masks`` (N, 64, 64), the
     oracle (``--oracle-masks``, not the paper): MuJoCo's visible masks in place of steps 1-2.
-    ``refine``: masks (K, 64, 64) -> masks (K', 64, 64), a hook right after step 2 (None here;
-    experiments/sawyer_eval.py's ``--layer-cut`` uses it)."""
+    ``refine``: masks (K, 64, 64) -> masks (K', 64, 64), a hook after step 2 (``--layer-cut``)."""
     if true_masks is not None:
         masks = true_masks[np.argsort(-true_masks.sum((1, 2)), kind="stable")]  # largest first, as components
         masks = masks[masks.sum((1, 2)) >= seg.min_pixels]
     else:
         masks = components(img, colour_filter(img, seg.sat_min, seg.val_min), seg.chroma_tol, seg.min_pixels,
-                           seg.edge_aware, seg.edge_tol, seg.merge_tol, seg.absorb_thin)
+                           seg.edge_aware, seg.edge_tol, seg.merge_tol, seg.absorb_thin, seg.face_w)
     if refine is not None:
         masks = refine(masks)
     if not len(masks):
         return np.zeros((0, data.IMG, data.IMG, 3), np.uint8), masks
     colours = np.stack([img[m].mean(0) for m in masks])  # (K, 3) mean colour inside each raw segment
     if seg.grow and true_masks is None:
-        masks = grow(masks)  # (K, 64, 64) one pixel wider, as the training masks
+        masks = grow(masks, img if seg.blend > 0 else None, seg.blend)  # (K, 64, 64) one pixel wider, as the training masks
     if seg.nn_masks and index is not None:
         masks = index.nearest(masks)
     if seg.mean_fill:
@@ -351,11 +383,7 @@ def segment(img: np.ndarray, seg: SegConfig, index: MaskIndex | None,
 def features(a: np.ndarray) -> torch.Tensor:
     """Actions (M, 8) -> the embedder's input (M, 10): shape one-hot (cube, rectangle), x, y, z
     scaled to about [-1, 1], sin and cos of 4 yaw (a cube repeats every quarter turn; the
-    rectangle's yaw is 0), rgb.
-
-    >>> tuple(features(np.zeros((2, 8))).shape)
-    (2, 10)
-    """
+    rectangle's yaw is 0), rgb."""
     a = np.asarray(a, float).reshape(-1, 8)  # (M, A)
     lo = np.array([WORKSPACE[k][0] for k in "xyz"])
     hi = np.array([WORKSPACE[k][1] for k in "xyz"])
@@ -397,8 +425,7 @@ def held_views(n_blocks: int = 16, positions: int = 100, seed: int = 0, cache: s
     imgs, masks, acts = [], [], []
     prog = util.Progress(n_blocks * positions, unit="views", name="held views", every=10.0)
     for k in range(n_blocks):
-        shape = PICKABLE[k % 2]
-        rgb = data.random_rgb(rng)
+        shape, rgb = PICKABLE[k % 2], data.random_rgb(rng)
         for j in range(positions):
             pos = np.array([rng.uniform(*WORKSPACE[c]) for c in "xyz"])
             yaw = rng.uniform(-np.pi / 4, np.pi / 4) if shape == "cube" else 0.0
@@ -428,10 +455,8 @@ def embedder_targets(views: dict, learned, seg: SegConfig, index, oracle: bool =
     keep, S = [], []
     for i, (img, true) in enumerate(zip(views["images"], views["masks"])):
         segs, masks = segment(img, seg, index, true[None] if oracle else None)
-        if not len(masks):
-            continue
         iou = (masks & true).sum((1, 2)) / np.maximum((masks | true).sum((1, 2)), 1)
-        if iou.max() > 0.3:
+        if iou.max(initial=0) > 0.3:
             keep.append(i)
             S.append(segs[int(iou.argmax())])
     o = learned.percept(images(np.stack(S))[:, None])[:, 0]  # (P', D)
@@ -446,9 +471,7 @@ def train_embedder(actions: np.ndarray, o: torch.Tensor, steps: int = 3000, seed
     Y = o.float()
     f = Embedder(o.shape[1], mean=Y.mean(0), std=Y.std(0).clamp_min(1e-3 * float(Y.std())))
     opt = torch.optim.Adam(f.net.parameters(), lr=1e-3)
-    rng = np.random.default_rng(seed)
-    X = actions
-    losses, t0 = [], time.time()
+    rng, X, losses, t0 = np.random.default_rng(seed), actions, [], time.time()
     with torch.no_grad():
         losses.append(float(((f(X) - Y) ** 2).mean()))
     for step in range(steps):
@@ -494,16 +517,8 @@ def pixel_terms(f_render, O_goal: torch.Tensor, S_goal: torch.Tensor, w_obs: flo
     >>> [round(x, 3) for x in cost(None, o_m, o_bar, np.array([0, 0])).tolist()]   # 3 * sqrt(2) * 1/3
     [0.0, 1.414]
 
-    The per-goal search scores each batch twice (against the nearest goal object, then against its
-    own): a second call with the same ``o_bar`` renders only what the first did not (``calls``
-    holds the size of each f_render batch; frac 0.5 renders the best one of the two samples):
-
-    >>> calls = []; g = lambda O: (calls.append(len(O)) or f(O)[0],)
-    >>> cost = pixel_terms(g, torch.eye(4)[:2], torch.zeros(2, 3, 64, 64), frac=0.5)
-    >>> _ = cost(None, o_m, o_bar, np.array([0, 0])); _ = cost(None, o_m, o_bar, np.array([1, 0])); calls
-    [2]
-    >>> _ = cost(None, o_m, o_bar.clone(), np.array([1, 0])); calls   # a new batch renders again
-    [2, 2]
+    The per-goal search scores each batch twice: a second call with the same ``o_bar`` renders only
+    what the first did not (test: test_pixel_terms_render_each_sample_once_per_batch).
     """
     c = plan.goal_scale(O_goal)
     cache = dict(o_bar=None, R={})  # sample index -> (f_render(o_bar), f_render(o_m)) for the last o_bar
@@ -549,9 +564,7 @@ class CubeRectDist:
 
 
 def action_bounds() -> tuple[np.ndarray, np.ndarray]:
-    lo = np.array([WORKSPACE["x"][0], WORKSPACE["y"][0], WORKSPACE["z"][0], 0.0, 0, 0, 0])
-    hi = np.array([WORKSPACE["x"][1], WORKSPACE["y"][1], WORKSPACE["z"][1], np.pi, 1, 1, 1])
-    return lo, hi
+    return tuple(np.array([*(WORKSPACE[k][i] for k in "xyz"), (0.0, np.pi)[i], i, i, i], float) for i in (0, 1))  # lo, hi: x y z yaw rgb
 
 
 @dataclass
@@ -573,6 +586,10 @@ class SawyerConfig:
     "segmentation step 2: a component with no interior pixel (a 1-2 pixel rim along a block's edge) joins the neighbour it borders most"
     grow: bool = True
     "segmentation step 2, last: each mask grows by one pixel, as the training masks count the blended rim (not in the paper's list)"
+    face_w: int = 8
+    "beyond the paper (0: off): joins a strip at most this many columns wide to the block beside it, if of near chromaticity (a side face in shade)"
+    blend: float = 0.06
+    "beyond the paper (0: off, every neighbour): a mask grows only into pixels more than this blend of it and the pixel beyond"
     oracle_masks: bool = False
     "not the paper, an upper bound: MuJoCo's true visible masks in place of segmentation steps 1-2 (steps 3-4 still run)"
     w_obs: float = 10.0
@@ -584,9 +601,7 @@ class SawyerConfig:
     search: str = "cem"
     "lines 4-5: cem (the paper's) or per-goal (one CEM per goal object left), as plan.py's --search"
     order: str = "greedy"
-    "line 14, as plan.py's --order: greedy (the paper's), bottom-up (reads the goal segments' masks) or model"
-    order_weight: float = plan.W_ORDER
-    "--order model: weight of the predicted movement at line 14"
+    "line 14, as plan.py's --order: greedy (the paper's) or bottom-up (reads the goal segments' masks)"
     iters: int = 3
     "CEM iterations per action (paper 5)"
     samples: int = 200
@@ -620,7 +635,7 @@ class Builder:
         self.learned = plan.Learned(self.model, physics=True)
         self.world = SawyerWorld(6)
         self.seg = SegConfig(mean_fill=cfg.mean_fill, nn_masks=cfg.nn_masks, edge_aware=cfg.edge_aware,
-                             absorb_thin=cfg.absorb_thin, grow=cfg.grow)
+                             absorb_thin=cfg.absorb_thin, grow=cfg.grow, blend=cfg.blend, face_w=cfg.face_w)
         self.index = MaskIndex(f"data/sawyer_masks_{cfg.mask_pairs}", cfg.mask_pairs, quiet=quiet) if cfg.nn_masks else None
         self.embedder, self.embed_loss = None, []
         if cfg.embedder:
@@ -648,9 +663,8 @@ class Builder:
     def build(self, goal: dict, rng: np.random.Generator, record: bool = False) -> dict:
         """Show the goal to the camera, then plan and build it with the arm.  Returns a record."""
         cfg, w = self.cfg, self.world
-        for b in goal["blocks"]:
-            if b.shape not in PICKABLE:
-                raise UserError(f"goal {goal['id']} has a {b.shape}: the arm picks only {' and '.join(PICKABLE)}")
+        for bad in [b.shape for b in goal["blocks"] if b.shape not in PICKABLE][:1]:
+            raise UserError(f"goal {goal['id']} has a {bad}: the arm picks only {' and '.join(PICKABLE)}")
         w.reset(goal["blocks"])
         goal_img = w.camera()
         S_goal, goal_masks = self.camera_segments()  # (N, 3, 64, 64), (N, 64, 64)
@@ -682,8 +696,7 @@ class Builder:
             steps = plan.algorithm1(S_goal, self.learned.percept, self.learned.physics_new, self.renderer,
                                     self.observe_camera, execute, search,
                                     embed=self.embed if cfg.embedder else None, extra_cost=extra_cost,
-                                    **plan.order_hooks(cfg.order, goal_masks, lambda O: self.model.render(O, None),
-                                                       cfg.order_weight))  # --order: line 14
+                                    order=plan.line14_order(cfg.order, goal_masks))  # --order: line 14
         built = w.blocks()
         s = plan.score_build(goal["blocks"], built, cfg.threshold)
         frames = w.recording or []
@@ -708,11 +721,8 @@ class Builder:
 # shoulder pitch, upper-arm roll, elbow pitch, forearm roll, wrist pitch, hand roll, as on Sawyer;
 # position servos on every joint, gravity compensation on the links; two box fingers on slide
 # joints, servos with a force limit.  Control (``ik_step``): damped least squares every 10 ms tick,
-# the tool point along straight lines at SPEED.  Pick and place (``pick_and_place``): a fresh
-# block of the action's shape and colour waits in the supply area (x = 3.2, out of view, as if a
-# person restocked it); the arm grasps it from above, carries it over the structure, turns the
-# hand to the action's yaw, lowers it to the action's (x, y, z) (or until it touches what is
-# below) and opens.  Actions outside WORKSPACE, or with a pyramid, are refused (``UserError``).
+# the tool point along straight lines at SPEED.  Pick and place: ``pick_and_place``, from a supply
+# area out of view; actions outside WORKSPACE, or with a pyramid, are refused (``UserError``).
 # Blocks weigh a tenth of data.py's (BLOCK_DENSITY; relative masses, and so how blocks rest on
 # each other, are the same) so that the fingers' friction holds them.
 # ==============================================================================================

@@ -8,15 +8,18 @@ goals/sawyer from camera images (O2P2, Janner et al. ICLR 2019, Sec. 3.4 and app
     python -m experiments.sawyer_eval --oracle-masks          # MuJoCo's true masks in place of segmentation (an upper bound)
     python -m experiments.sawyer_eval --probe-segments        # the count probe: segments against the true masks, no building
     python -m experiments.sawyer_eval --diagnose-shapes       # each goal rectangle's cost against cubes in its place
+    python -m experiments.sawyer_eval --diagnose-segments     # each goal block's segment against its true mask, and a figure
+    python -m experiments.sawyer_eval --true-at goal          # true masks in one place only (goal, line3, embedder): a diagnosis
     python -m experiments.sawyer_eval --make-goals            # (re)write goals/sawyer
 
-``--layer-cut`` (beyond the paper: it uses the blocks' known height; ``LayerCutBuilder``, through
-``segment``'s ``refine`` hook) and ``--no-edge-aware`` (the plain chaining) change the
-segmentation for every one of these.  Outputs go under runs/sawyer/ by default: OUT.json (every
-goal, the config), OUT.png (goal | final camera image, green = built) and OUT_strip.png (the
-first build frame by frame); the probe writes runs/sawyer/probe.json and probe.png.  The committed
-results are refreshed with ``--out results/sawyer_eval --strip results/sawyer_strip.png`` (and
-``--true-actions --out results/sawyer_true_actions``).  Measured numbers: README and results/NOTES.md.
+The layer cut (on by default, ``--no-layer-cut`` turns it off; beyond the paper: it uses the
+blocks' known height; ``EvalBuilder``, through ``segment``'s ``refine`` hook) and ``--no-edge-aware``
+(the plain chaining) change the segmentation for every one of these.  Outputs go under
+runs/sawyer/ by default: OUT.json (every goal, the config), OUT.png (goal | final camera image,
+green = built) and OUT_strip.png (the first build frame by frame); the probe writes
+runs/sawyer/probe.json and probe.png.  The committed results are refreshed with ``--out
+results/sawyer_eval --strip results/sawyer_strip.png`` (and ``--true-actions --out
+results/sawyer_true_actions``).  Measured numbers: README and results/NOTES.md.
 """
 from __future__ import annotations
 
@@ -37,7 +40,9 @@ from util import UserError
 from experiments.closed_loop import supports
 from experiments.common import parse_seeds
 from observe import A_SHAPE, A_X
-from sawyer_sim import PICKABLE, SHAPES, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, pixel_terms, segment
+from perceive import images
+from sawyer_sim import (PICKABLE, SHAPES, WORKSPACE, Builder, SawyerConfig, SawyerWorld, SegConfig, colour_filter,
+                        pixel_terms, segment)
 
 
 @dataclass
@@ -63,8 +68,12 @@ class SawyerEvalConfig(SawyerConfig):
     "instead of building: for each goal rectangle that rests on others, teacher-forced (the layers below it in place), d_m and the two pixel terms of the true rectangle and of cubes in its place"
     seeds: str = ""
     "comma-separated seeds, e.g. 0,1: one evaluation each (PREFIX_seedS.*), then their mean (one run varies by about 2 goals)"
-    layer_cut: bool = False
-    "beyond the paper: also split segments at the image rows where the block layers (0.8 high) meet; never for the held-block views"
+    layer_cut: bool = True
+    "beyond the paper (the blocks' known height and the camera's pose): also split segments at the image rows where the block layers (0.8 high) meet; never for the held-block views"
+    true_at: str = ""
+    "not the method, a diagnosis: MuJoCo's true masks in place of segmentation steps 1-2 in these places only, comma-separated from goal (the goal segments), line3 (the placed blocks), embedder (its targets)"
+    diagnose_segments: bool = False
+    "instead of building: each goal block's segment against its true mask (IoU, lost and added pixels by cause, IoU after step 4) and a figure goal | segments | true masks | f_render(f_percept(segments))"
 
 
 PRESETS = {"tiny": dict(limit=2, samples=60, iters=2, embed_steps=300),
@@ -219,7 +228,8 @@ def probe_segments(cfg: SawyerEvalConfig) -> dict:
                         f"`python -m experiments.sawyer_eval --make-goals --goals {cfg.goals}`")
     t0 = time.time()
     w = SawyerWorld(6)
-    seg = SegConfig(mean_fill=False, nn_masks=False, edge_aware=cfg.edge_aware, absorb_thin=cfg.absorb_thin, grow=cfg.grow)
+    seg = SegConfig(mean_fill=False, nn_masks=False, edge_aware=cfg.edge_aware, absorb_thin=cfg.absorb_thin, grow=cfg.grow,
+                    blend=cfg.blend, face_w=cfg.face_w)
 
     def refine(camera):  # segment's hook: --layer-cut at this camera's layer rows, else none
         if not cfg.layer_cut:
@@ -256,7 +266,8 @@ def probe_segments(cfg: SawyerEvalConfig) -> dict:
               f"{s['missed']} missed", flush=True)
     out = cfg.out or "runs/sawyer/probe"
     variant = (("edge-aware" if cfg.edge_aware else "plain linking") + ("" if cfg.absorb_thin else ", thin rims kept")
-               + ("" if cfg.grow else ", not grown") + (" + layer cut" if cfg.layer_cut else ""))
+               + ("" if cfg.grow else ", not grown") + (f", grown into blends > {cfg.blend}" if cfg.grow and cfg.blend else "")
+               + (f" + side faces < {cfg.face_w} columns" if cfg.face_w else "") + (" + layer cut" if cfg.layer_cut else ""))
     util.write_json(out + ".json", dict(variant=variant, summary=summary, views=rows, seconds=time.time() - t0,
                                         config=asdict(cfg)))
     util.write_png(out + ".png", util.image_grid([sum(pics[i:i + 5], []) for i in range(0, len(pics), 5)]).repeat(2, 0).repeat(2, 1))
@@ -321,22 +332,47 @@ def layer_cut(masks: np.ndarray, rows, min_pixels: int = 20) -> np.ndarray:
     return out[np.argsort(-out.sum((1, 2)), kind="stable")]
 
 
-class LayerCutBuilder(Builder):
-    """``--layer-cut``: the method's Builder whose camera segments (goal and line 3, not the
-    embedder's held-block views, which hang at any height) are cut at the real camera's layer
-    rows, through ``segment``'s ``refine`` hook (not with ``--oracle-masks``)."""
+TRUE_AT = ("goal", "line3", "embedder")
 
-    def __init__(self, cfg: SawyerConfig, quiet: bool = False):
-        super().__init__(cfg, quiet)
-        self.rows = layer_rows(self.world)
 
-    def camera_segments(self, refine=None):
-        cut = None if self.cfg.oracle_masks else (lambda m: layer_cut(m, self.rows, self.seg.min_pixels))
-        return super().camera_segments(cut)
+def true_places(true_at: str) -> set[str]:
+    """--true-at's places, or one line.
+
+    >>> sorted(true_places("goal,embedder")), sorted(true_places(""))
+    (['embedder', 'goal'], [])
+    """
+    at = set(filter(None, true_at.split(",")))
+    if at - set(TRUE_AT):
+        raise UserError(f"--true-at takes a comma-separated list of {', '.join(TRUE_AT)}, not {true_at!r}")
+    return at
+
+
+class EvalBuilder(Builder):
+    """The method's Builder with the evaluation's two changes to segmentation.  ``--layer-cut``: camera
+    segments (goal and line 3, not the embedder's held-block views, which hang at any height) are cut
+    at the real camera's layer rows, through ``segment``'s ``refine`` hook.  ``--true-at``: MuJoCo's
+    true masks in place of steps 1-2 in the places named (a diagnosis; ``--oracle-masks`` is all three)."""
+
+    def __init__(self, cfg: SawyerEvalConfig, quiet: bool = False):
+        self.at = set(TRUE_AT) if cfg.oracle_masks else true_places(cfg.true_at)
+        super().__init__(replace(cfg, oracle_masks="embedder" in self.at), quiet)  # the embedder's targets
+        self.cfg = cfg
+        self.rows = layer_rows(self.world) if cfg.layer_cut else None
+
+    def camera_segments(self, refine=None, place: str = "goal"):
+        oracle = place in self.at
+        cut = None if oracle or self.rows is None else (lambda m: layer_cut(m, self.rows, self.seg.min_pixels))
+        img = self.world.camera()
+        segs, masks = segment(img, self.seg, self.index, self.world.camera_masks() if oracle else None, cut)
+        return (images(segs) if len(segs) else torch.zeros(0, 3, data.IMG, data.IMG)), masks
+
+    def observe_camera(self) -> torch.Tensor:
+        return self.camera_segments(place="line3")[0]
+
 
 
 def make_builder(cfg: SawyerEvalConfig) -> Builder:
-    return LayerCutBuilder(cfg) if cfg.layer_cut else Builder(cfg)
+    return EvalBuilder(cfg) if cfg.layer_cut or cfg.true_at or cfg.oracle_masks else Builder(cfg)
 
 
 def rectangle_steps(goal: dict) -> list[tuple[int, list[Block]]]:
@@ -368,7 +404,7 @@ def diagnose_shapes(cfg: SawyerEvalConfig, builder: Builder | None = None) -> di
             if not steps:
                 continue
             w.reset(g["blocks"])
-            S_goal = builder.observe_camera()  # (N, 3, 64, 64)
+            S_goal = builder.camera_segments()[0]  # the goal's segments (N, 3, 64, 64)
             if not len(S_goal):
                 continue
             O_goal = learned.percept(S_goal[None])[0]  # (N, D)
@@ -410,6 +446,108 @@ def diagnose_shapes(cfg: SawyerEvalConfig, builder: Builder | None = None) -> di
     return summary
 
 
+LOST = ("rim", "dark", "pale", "split", "neighbour")  # why a true-mask pixel is not in the block's segment
+ADDED = ("neighbour", "arm", "background")  # what a segment pixel outside the block's true mask is
+
+
+def arm_mask(w: SawyerWorld) -> np.ndarray:
+    """The arm's visible pixels in the real camera, bool (64, 64), by the true masks' rule."""
+    w.real.enable_segmentation_rendering()
+    w.real.update_scene(w.data, camera="real", scene_option=w.opt)
+    seg = w.real.render()[::-1][..., 0]
+    w.real.disable_segmentation_rendering()
+    return data.visible_masks(seg, np.array(sorted(w.arm_geoms))).any(0)
+
+
+def block_causes(img: np.ndarray, masks: np.ndarray, true: np.ndarray, arm: np.ndarray, seg: SegConfig) -> list[dict]:
+    """Each block's segment (the one holding most of its true pixels) against its true mask:
+    IoU, and every pixel lost or added counted by one cause.  Lost (in the true mask, not the
+    segment): ``rim`` on the true mask's 1-pixel border and in no segment (the blended edge);
+    ``dark`` / ``pale`` dropped by the colour filter, value below ``val_min`` (a side face or
+    shadow) / saturation below ``sat_min`` (a highlight); ``split`` in a segment that is no
+    block's (a face cut off, or a piece under ``min_pixels``); ``neighbour`` in another block's
+    segment.  Added: ``neighbour`` another block's true pixel, ``arm``, ``background`` (floor,
+    shadow, the grown rim).  masks (K, H, W), true (N, H, W), arm (H, W).
+
+    >>> t = np.zeros((2, 6, 6), bool); t[0, :, :3] = True; t[1, :, 3:] = True   # two blocks side by side
+    >>> img = np.full((6, 6, 3), 200, np.uint8); img[..., 1:] = 40
+    >>> [(r["iou"], r["added"]["neighbour"]) for r in block_causes(img, (t[0] | t[1])[None], t, np.zeros((6, 6), bool), SegConfig())]
+    [(0.5, 18), (0.5, 18)]
+    """
+    x = img.astype(np.float32) / 255
+    mx, mn = x.max(-1), x.min(-1)
+    passed = colour_filter(img, seg.sat_min, seg.val_min)
+    K = len(masks)
+    inter = (true[:, None] & masks[None]).sum((2, 3)) if K else np.zeros((len(true), 0))  # (N, K)
+    owner = np.where(inter.max(1, initial=0) > 0, inter.argmax(1) if K else -1, -1)  # (N,)
+    which = np.full(img.shape[:2], -1)  # the segment of each pixel (the first, where grown masks overlap)
+    for k in range(K - 1, -1, -1):
+        which[masks[k]] = k
+    owned = set(owner[owner >= 0].tolist())
+    p = np.pad(true, ((0, 0), (1, 1), (1, 1)))
+    border = true & ~(p[:, :-2, 1:-1] & p[:, 2:, 1:-1] & p[:, 1:-1, :-2] & p[:, 1:-1, 2:])  # (N, H, W)
+    rows = []
+    for n, t in enumerate(true):
+        S = masks[owner[n]] if owner[n] >= 0 else np.zeros_like(t)
+        lost, add = t & ~S, S & ~t
+        free = lost & (which < 0)
+        lo = dict(rim=free & border[n], dark=free & ~border[n] & ~passed & (mx <= seg.val_min),
+                  pale=free & ~border[n] & ~passed & (mx > seg.val_min),
+                  split=lost & (which >= 0) & ~np.isin(which, list(owned)) | free & ~border[n] & passed,
+                  neighbour=lost & (which >= 0) & np.isin(which, list(owned - {owner[n]})))
+        other = np.delete(true, n, 0).any(0)
+        ad = dict(neighbour=add & other, arm=add & ~other & arm, background=add & ~other & ~arm)
+        rows.append(dict(iou=round(float((t & S).sum() / max((t | S).sum(), 1)), 3), pixels=int(t.sum()),
+                         lost={c: int(v.sum()) for c, v in lo.items()}, added={c: int(v.sum()) for c, v in ad.items()}))
+    return rows
+
+
+def diagnose_segments(cfg: SawyerEvalConfig, builder: Builder | None = None) -> dict:
+    """Each goal block of ``cfg.goals`` in the real camera: its segment (steps 1-2, as ``cfg`` sets
+    them) against its true mask (``block_causes``), the IoU after step 4 (the nearest training
+    mask), and a figure: goal image | our segments | true masks | f_render(f_percept(.)) of our
+    segments | of the true masks' segments (steps 3-4 on both)."""
+    builder = builder or make_builder(replace(cfg, embedder=False))  # the model and the mask index; no embedder
+    w, seg = builder.world, replace(builder.seg, mean_fill=False, nn_masks=False)
+    cut = (lambda m: layer_cut(m, builder.rows, seg.min_pixels)) if getattr(builder, "rows", None) else None
+    render = lambda S: (builder.model.render(builder.learned.percept(S[None]), None)[0][0].clamp(0, 1) * 255).byte().permute(1, 2, 0).numpy()
+    rows, pics = [], []
+    with torch.no_grad():
+        for g in load_sawyer_goals(cfg):
+            w.reset(g["blocks"])
+            img, true, arm = w.camera(), w.camera_masks(), arm_mask(w)
+            masks = segment(img, seg, None, None, cut)[1]  # steps 1-2 (grown)
+            S_ours, nn = segment(img, builder.seg, builder.index, None, cut)  # steps 1-4, what the model sees
+            S_true = segment(img, builder.seg, builder.index, true)[0]
+            for n, r in enumerate(block_causes(img, masks, true, arm, seg)):
+                b = g["blocks"][n]
+                iou_nn = float(((nn & true[n]).sum((1, 2)) / np.maximum((nn | true[n]).sum((1, 2)), 1)).max(initial=0))
+                top = b.shape == "horizontal_rectangle" and b.pos[2] > data.FLOOR_Z + 1.0
+                rows.append(dict(goal=g["id"], block=n, shape=b.shape, top_rectangle=bool(top), n_seg=len(masks),
+                                 n_goal=len(true), iou_nn=round(iou_nn, 3), **r))
+            pics.append([img, label_image(masks), label_image(true),
+                         render(images(S_ours)) if len(S_ours) else np.zeros_like(img), render(images(S_true))])
+    groups = {"all blocks": rows, "raised rectangles": [r for r in rows if r["top_rectangle"]],
+              "other blocks": [r for r in rows if not r["top_rectangle"]]}
+    summary = {}
+    for name, rs in groups.items():
+        if not rs:
+            continue
+        px = sum(r["pixels"] for r in rs)
+        s = dict(blocks=len(rs), iou=float(np.mean([r["iou"] for r in rs])), iou_nn=float(np.mean([r["iou_nn"] for r in rs])),
+                 below_half=sum(r["iou"] < 0.5 for r in rs), pixels=px,
+                 lost={c: sum(r["lost"][c] for r in rs) for c in LOST}, added={c: sum(r["added"][c] for r in rs) for c in ADDED})
+        summary[name] = s
+        print(f"{name:<17s} {s['blocks']:3d} blocks: IoU {s['iou']:.2f} (after step 4 {s['iou_nn']:.2f}), {s['below_half']} below 0.5; "
+              f"of {px} true pixels lost " + ", ".join(f"{c} {100 * v / px:.1f}%" for c, v in s["lost"].items())
+              + "; added " + ", ".join(f"{c} {100 * v / px:.1f}%" for c, v in s["added"].items()), flush=True)
+    out = cfg.out or "runs/sawyer/diagnose_segments"
+    util.write_json(out + ".json", dict(summary=summary, blocks=rows, config=asdict(cfg)))
+    util.write_png(out + ".png", util.image_grid([sum(pics[i:i + 2], []) for i in range(0, len(pics), 2)]))  # two goals a row
+    print(f"wrote {out}.json, {out}.png (goal | our segments | true masks | f_render of ours | f_render of the true masks')")
+    return summary
+
+
 def evaluate_seeds(cfg: SawyerEvalConfig) -> dict:
     """``evaluate`` once per seed of --seeds with one Builder (the model, mask index and
     embedder do not depend on the seed), each to PREFIX_seedS; the last line is the mean."""
@@ -433,10 +571,11 @@ def main(argv=None):
     if cfg.iters < 1 or cfg.samples < 2 or not 0 < cfg.extra_frac <= 1:
         raise UserError("--iters must be >= 1, --samples >= 2 and --extra-frac in (0, 1]")
     plan.check_search(cfg.search)
-    plan.check_order(cfg.order, cfg.order_weight)
+    true_places(cfg.true_at)
+    plan.check_order(cfg.order)
     if cfg.seeds:
         parse_seeds(cfg.seeds)  # a bad list is refused before anything runs
-    builds = not (cfg.make_goals or cfg.probe_segments or cfg.true_actions or cfg.diagnose_shapes)
+    builds = not (cfg.make_goals or cfg.probe_segments or cfg.true_actions or cfg.diagnose_shapes or cfg.diagnose_segments)
     if builds and cfg.search == "per-goal":  # the first step shares its samples over every goal object, as plan.run
         plan.check_split("per-goal", cfg.samples, max((len(g["blocks"]) for g in load_sawyer_goals(cfg)), default=1))
     if cfg.make_goals:
@@ -445,6 +584,8 @@ def main(argv=None):
         probe_segments(cfg)
     elif cfg.diagnose_shapes:
         diagnose_shapes(cfg)
+    elif cfg.diagnose_segments:
+        diagnose_segments(cfg)
     elif cfg.seeds:
         evaluate_seeds(cfg)
     elif cfg.true_actions:
