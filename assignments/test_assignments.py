@@ -126,7 +126,8 @@ def test_the_project_is_compiled_from_source_not_from_a_forged_pycache(tmp_path,
         monkeypatch.setattr(assignments, "FRESH", assignments.FRESH | ({str(tmp_path)} if fresh else set()))
         assert importlib.import_module("o2p2_mod").X == want
     sys.modules.pop("o2p2_mod")
-    assert type(importlib.util.find_spec("plan").loader) is assignments.FromSource
+    assert type(assignments.FreshFinder.find_spec("plan").loader) is assignments.FromSource  # (sys.modules aside: the
+    # whole suite may have imported plan before assignments; `python -m assignments.check` imports assignments first)
 
 
 def test_the_grader_survives_a_child_that_signals_it(tmp_path):
