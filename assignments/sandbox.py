@@ -348,7 +348,7 @@ def child(n: int, cases: str, answers: str, status: str, tmp: str, file: str, re
 
 # -- The zygote: torch and the project imported once, one fork per child (about 0.3 s, not 2 s, a child)
 def zygote() -> None:
-    """Per JSON line (``child``'s arguments, a log): fork a child in its own session, answer {"pid"}, then {"status"}."""
+    """Per JSON line (``child``'s arguments, a log): fork a child (setsid: its own process group), answer {"pid"}, then {"status"}."""
     import assignments.ex6_ablation, perceive, physics, render, util  # noqa: F401,E401  (what children use: imported once, stubbed in each)
     out = os.fdopen(os.dup(1), "w")
     for line in sys.stdin:
