@@ -31,6 +31,9 @@ footprints (half sizes from data.HALF, yaw ignored) overlap.  The built blocks a
 final state, so a block knocked off later is charged to the step that placed it.  A failed build
 whose steps all pass these checks is labelled ``other`` (the final greedy matching disagrees).
 
+The record line (runs whose records keep the hand's release poses) says how often a block came to
+rest away from where the hand let it go, which is where ``--hand-lift``'s record goes wrong.
+
 The depth line reads every step of every build: the correlation of the action's y (depth) with its
 goal block's y, by the goal block's height (floor z < 0.3, middle 0.3-1.2, above 1.2), the mean
 y - goal y there (negative: behind the goal), and of the blocks that fell, how many were released
@@ -198,6 +201,37 @@ def depth_line(d: dict) -> str:
             + f"  |  fallen blocks {d['fallen']}, released more than 0.3 behind their goal {d['fallen_behind']}")
 
 
+def record(records: list[dict], far: float = 0.3) -> dict:
+    """How far the hand's record (plan.py's ``Episode.released``, the pose each block was let go at)
+    lies from where the block came to rest: over every placed block of the ``records`` that carry
+    it, the blocks more than 0.1 and more than ``far`` off (largest |x|, |y| or |z| difference),
+    and the builds with a block before the last more than ``far`` off (later lifts read a wrong
+    record there), with how many of them failed.
+
+    >>> r = dict(success=False, built=[dict(shape="cube", pos=[0, 0, -0.1]), dict(shape="cube", pos=[1, 0, -0.1])],
+    ...          released=[dict(shape="cube", pos=[0, 0, 0.5]), dict(shape="cube", pos=[1, 0, 0.0])])
+    >>> record([r])
+    {'blocks': 2, 'off_01': 1, 'off_far': 1, 'builds_broken': 1, 'broken_failed': 1}
+    """
+    out = dict(blocks=0, off_01=0, off_far=0, builds_broken=0, broken_failed=0)
+    for r in records:
+        if "released" not in r:
+            continue
+        off = [float(np.abs(np.asarray(a["pos"]) - np.asarray(b["pos"])).max()) for a, b in zip(r["released"], r["built"])]
+        out["blocks"] += len(off)
+        out["off_01"] += sum(e > 0.1 for e in off)
+        out["off_far"] += sum(e > far for e in off)
+        broken = any(e > far for e in off[:-1])
+        out["builds_broken"] += broken
+        out["broken_failed"] += broken and not r["success"]
+    return out
+
+
+def record_line(d: dict, far: float = 0.3) -> str:
+    return (f"hand's record: blocks {d['blocks']}, released more than 0.1 from where they rest {d['off_01']}, more than "
+            f"{far:g} {d['off_far']}  |  builds with such a block before the last {d['builds_broken']} (failed {d['broken_failed']})")
+
+
 def load_records(folder) -> list[dict]:
     """Every SET/ID.json build record under a plan.py output folder."""
     paths = sorted(p for p in Path(folder).glob("*/*.json"))
@@ -243,6 +277,8 @@ def report(folders, diagnose_paths=(), threshold: float = 0.2) -> list[str]:
         recs = load_records(f)
         out += [f"closed-loop --search {flag_of(f)} --order {flag_of(f, 'order', 'greedy')} ({f}): "
                 + line(shares(recs, threshold)), f"closed-loop ({f}) " + depth_line(depth(recs))]
+        if any("released" in r for r in recs):  # plan.py runs that kept the hand's record
+            out.append(f"closed-loop ({f}) " + record_line(record(recs)))
     return out + [teacher_forced_line(p) for p in diagnose_paths]
 
 

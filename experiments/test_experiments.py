@@ -259,6 +259,20 @@ def test_closed_loop_report_names_each_search_beside_the_teacher_forced_shares(t
         closed_loop.main([str(tmp_path / "run"), "--diagnose", str(tmp_path / "none/diagnose.json")])
 
 
+def test_closed_loop_prints_the_hands_record_line_for_runs_that_kept_it(tmp_path):
+    """A build whose first block fell 0.8 from where the hand let it go: the record line counts it,
+    and the build as one whose record was wrong before its last step."""
+    from experiments import closed_loop
+    cube = lambda x, z: data.Block("cube", [x, 0, z]).to_json()
+    rec = dict(set="s", id=0, success=False, goal=[cube(0, -0.1), cube(0, 0.7)], built=[cube(0.8, -0.1), cube(0, -0.1)],
+               released=[cube(0, -0.1), cube(0, -0.05)], actions=[dict(goal_object=0), dict(goal_object=1)])
+    (tmp_path / "run/s").mkdir(parents=True)
+    (tmp_path / "run/s/0.json").write_text(json.dumps(rec))
+    lines = closed_loop.report([tmp_path / "run"])
+    assert lines[2].endswith("hand's record: blocks 2, released more than 0.1 from where they rest 1, more than 0.3 1  |  "
+                             "builds with such a block before the last 1 (failed 1)"), lines
+
+
 def test_closed_loop_tells_a_block_that_fell_from_one_released_in_the_wrong_place():
     from experiments import closed_loop
     goal = [data.Block("cube", [0, -0.25, -0.1]), data.Block("cube", [0, -0.25, 0.7])]
