@@ -266,14 +266,14 @@ def goal_scale(O_goal: torch.Tensor) -> float:
 TRAIN_RANGE = ((-1.75, -0.5, -0.1), (1.75, 0.0, 3.0))
 
 
-def action_ranges() -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of the continuous part of an action (x, y, z, yaw, r, g, b): TRAIN_RANGE, yaw in
-    [0, pi], rgb in [0, 1].
+def action_ranges(box=TRAIN_RANGE) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the continuous part of an action (x, y, z, yaw, r, g, b): ``box``'s (x, y, z) low
+    and high (TRAIN_RANGE; the Sawyer's WORKSPACE), yaw in [0, pi], rgb in [0, 1].
 
     >>> lo, hi = action_ranges(); lo[:3].tolist(), hi[:3].tolist()
     ([-1.75, -0.5, -0.1], [1.75, 0.0, 3.0])
     """
-    (x0, y0, z0), (x1, y1, z1) = TRAIN_RANGE
+    (x0, y0, z0), (x1, y1, z1) = box
     return np.array([x0, y0, z0, 0.0, 0.0, 0.0, 0.0]), np.array([x1, y1, z1, np.pi, 1.0, 1.0, 1.0])
 
 
@@ -562,7 +562,7 @@ def hand_lift(actions: np.ndarray, released: list[Block]) -> np.ndarray:
     released from, not one inside its neighbour, whose outcome the training pairs never show.  The
     planner passes its hand's record of where it let go (``Episode.released``), never the
     simulator's poses; a block that slid or fell after its release is then not where the record
-    says (results/NOTES.md section 22).  actions (M, 8).
+    says (results/NOTES.md section 23).  actions (M, 8).
 
     >>> a = np.array([[0, 0.2, 0, -0.1, 0, 1, 0, 0], [0, 2.0, 0, -0.1, 0, 1, 0, 0]])   # into a placed cube, beside it
     >>> hand_lift(a, [Block("cube", [0, 0, -0.1])])[:, A_Z].round(2).tolist()

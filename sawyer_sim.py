@@ -564,7 +564,7 @@ class CubeRectDist:
 
 
 def action_bounds() -> tuple[np.ndarray, np.ndarray]:
-    return tuple(np.array([*(WORKSPACE[k][i] for k in "xyz"), (0.0, np.pi)[i], i, i, i], float) for i in (0, 1))  # lo, hi: x y z yaw rgb
+    return plan.action_ranges(tuple(zip(WORKSPACE["x"], WORKSPACE["y"], WORKSPACE["z"])))  # WORKSPACE's box, yaw, rgb
 
 
 @dataclass
